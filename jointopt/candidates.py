@@ -1,0 +1,307 @@
+"""Candidate dwell segments: the seed's ``generate_dwell_segments`` (Garg et al. 2013, Section IV).
+
+1. Mark the implant's surface triangles whose outward normal ray meets a tumour within ``mark_range_mm``.
+2. Offset each marked triangle inwards by the channel clearance (``diameter/2 + wall``, plus the planner's
+   margin) and sample it densely; keep the samples that are valid channel-axis points.
+3. Mark the voxels (side ``w`` = channel diameter) that the offset triangles cross; each marked voxel is
+   represented by the mean of its samples.
+4. Greedy pencil packing: repeatedly place the straight segment that covers the most still-uncovered marked
+   voxels (a voxel is covered when its representative lies within ``cover_tolerance_mm`` of the segment),
+   trying every uncovered voxel as a seed and a fixed fan of directions plus the patch's local principal
+   direction; the segment must be a valid channel piece and at least ``diameter + wall`` from every segment
+   already placed. Stop when no segment covers enough voxels to hold ``min_dwells_per_segment`` dwell
+   positions, or at ``max_segments``. Arkin et al.'s pencil packing is NP-hard; this greedy is the seed's
+   "suboptimal" cover, made deterministic.
+5. Each segment is oriented so that its tip is the end farther from the entry centre; dwell positions every
+   ``dwell.step_mm`` starting ``TIP_TO_FIRST_DWELL_MM`` before the tip.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from .constants import TIP_TO_FIRST_DWELL_MM
+from .geometry import frozen, normalize, segment_segment_distance
+from .records import DwellSegment
+
+
+@dataclass(frozen=True, slots=True)
+class CandidateSet:
+    segments: tuple[DwellSegment, ...]
+    voxel_points_mm: np.ndarray  # (v, 3) representative points of the marked voxels
+    voxel_covered: np.ndarray  # (v,) bool: within cover tolerance of some segment
+    marked_faces: int
+    voxel_size_mm: float
+
+    @property
+    def coverage_fraction(self) -> float:
+        return float(self.voxel_covered.mean()) if len(self.voxel_covered) else 0.0
+
+
+def dwell_positions_on_segment(start_mm, tip_mm, step_mm: float) -> np.ndarray:
+    """Dwell positions (k, 3) on ``[start, tip]``, tip side first, every ``step_mm`` from the first one
+    ``TIP_TO_FIRST_DWELL_MM`` before the tip."""
+    start_mm = np.asarray(start_mm, dtype=float)
+    tip_mm = np.asarray(tip_mm, dtype=float)
+    L = float(np.linalg.norm(tip_mm - start_mm))
+    if L < TIP_TO_FIRST_DWELL_MM - 1e-9:
+        return frozen(np.zeros((0, 3)))
+    d = (tip_mm - start_mm) / L
+    k = int(np.floor((L - TIP_TO_FIRST_DWELL_MM) / step_mm + 1e-9)) + 1
+    s = TIP_TO_FIRST_DWELL_MM + step_mm * np.arange(k)
+    return frozen(tip_mm[None, :] - s[:, None] * d[None, :])
+
+
+def _direction_fan() -> np.ndarray:
+    """21 unit directions, one per antipodal pair of a once-subdivided icosahedron's vertices."""
+    v = trimesh.creation.icosphere(subdivisions=1).vertices
+    v = v[np.lexsort((v[:, 0], v[:, 1], v[:, 2]))]
+    keep = []
+    for p in v:
+        if not any(abs(float(p @ q)) > 0.999 for q in keep):
+            keep.append(p)
+    return np.array(keep)
+
+
+def mark_faces(implant: trimesh.Trimesh, targets: list[trimesh.Trimesh], range_mm: float) -> np.ndarray:
+    """Indices of implant faces whose outward normal ray hits a target within ``range_mm``."""
+    if not targets:
+        return np.zeros(0, dtype=int)
+    tumours = trimesh.util.concatenate(targets)
+    origins = implant.triangles_center + 1e-4 * implant.face_normals
+    locs, ray_idx, _ = tumours.ray.intersects_location(origins, implant.face_normals, multiple_hits=False)
+    if len(ray_idx) == 0:
+        return np.zeros(0, dtype=int)
+    dist = np.linalg.norm(locs - origins[ray_idx], axis=1)
+    hit = np.unique(ray_idx[dist <= range_mm])
+    return hit
+
+
+def generate_candidates(case, env, *, rng: np.random.Generator) -> CandidateSet:
+    """Candidate dwell segments for a case, valid channel pieces for the planner's environment ``env``."""
+    ch = case.channel
+    opts = case.planner
+    w = ch.diameter_mm
+    from .planning import ChannelObstacles
+
+    checker = env.checker(ChannelObstacles(), opts.check_spacing_mm)
+    field = env.field
+    required = ch.clearance_mm + env.margin_mm + opts.segment_inset_mm
+    tol_cover = opts.cover_tolerance_mm or w
+    implant = case.implant.to_trimesh()
+    faces = mark_faces(implant, [t.mesh.to_trimesh() for t in case.targets], opts.mark_range_mm)
+    empty = CandidateSet((), frozen(np.zeros((0, 3))), np.zeros(0, dtype=bool), int(len(faces)), w)
+    if len(faces) == 0:
+        return empty
+    # offset the marked triangles inwards and sample them (a little deeper than required, so sampled points
+    # are valid despite interpolation)
+    offset = required + 0.05
+    tri = implant.triangles[faces] - offset * implant.face_normals[faces][:, None, :]
+    samples = _sample_triangles(tri, spacing_mm=w / 4, rng=rng)
+    ok = (field(samples) >= required) & (field.walls.height_mm(samples) >= required)
+    samples = samples[ok]
+    if len(samples) == 0:
+        return empty
+    lo = field.origin_mm
+    vox = np.floor((samples - lo) / w).astype(np.int64)
+    keys, inv = np.unique(vox, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    reps = np.zeros((len(keys), 3))
+    np.add.at(reps, inv, samples)
+    reps /= np.bincount(inv, minlength=len(keys))[:, None]
+    # a representative must itself be a valid axis point; otherwise snap it to its voxel's deepest sample
+    bad = field(reps) < required
+    if bad.any():
+        depth = field(samples)
+        for k in np.nonzero(bad)[0]:
+            members = np.nonzero(inv == k)[0]
+            reps[k] = samples[members[np.argmax(depth[members])]]
+    segments, covered = _pack_pencils(reps, case, checker, tol_cover)
+    return CandidateSet(tuple(segments), frozen(reps), frozen(covered, dtype=bool), int(len(faces)), w)
+
+
+def _sample_triangles(tri: np.ndarray, *, spacing_mm: float, rng: np.random.Generator) -> np.ndarray:
+    """Random points on triangles (t, 3, 3), about one per ``spacing_mm^2 / 2`` of area, at least 3 each."""
+    a = tri[:, 1] - tri[:, 0]
+    b = tri[:, 2] - tri[:, 0]
+    area = 0.5 * np.linalg.norm(np.cross(a, b), axis=1)
+    counts = np.maximum(3, np.ceil(2 * area / spacing_mm**2)).astype(int)
+    idx = np.repeat(np.arange(len(tri)), counts)
+    u = rng.random((len(idx), 2))
+    flip = u.sum(axis=1) > 1
+    u[flip] = 1 - u[flip]
+    return tri[idx, 0] + u[:, :1] * a[idx] + u[:, 1:] * b[idx]
+
+
+def _pack_pencils(reps, case, checker, tol_cover):
+    ch = case.channel
+    opts = case.planner
+    step = case.dwell.step_mm
+    sep = ch.separation_mm
+    w = ch.diameter_mm
+    min_len = TIP_TO_FIRST_DWELL_MM + (opts.min_dwells_per_segment - 1) * step
+    n = len(reps)
+    covered = np.zeros(n, dtype=bool)
+    blocked = np.zeros(n, dtype=bool)  # within sep of a chosen segment: no other segment can pass there
+    fan = _direction_fan()
+    tree = cKDTree(reps)
+    # local principal direction of the marked patch around each voxel
+    local_dirs = np.zeros((n, 3))
+    for i, nb in enumerate(tree.query_ball_point(reps, r=4 * w)):
+        pts = reps[nb] - reps[nb].mean(axis=0)
+        if len(nb) >= 3:
+            local_dirs[i] = np.linalg.svd(pts, full_matrices=False)[2][0]
+        else:
+            local_dirs[i] = fan[0]
+    chosen: list[tuple[np.ndarray, np.ndarray]] = []
+    segments: list[DwellSegment] = []
+    entry_c = case.entry.center_mm
+    tried: set[tuple[int, int]] = set()
+    while len(segments) < opts.max_segments:
+        free = np.nonzero(~covered & ~blocked)[0]
+        if len(free) == 0:
+            break
+        seeds = free[:: max(1, len(free) // 150)]
+        proposals = []
+        for si in seeds:
+            dirs = np.vstack([local_dirs[si][None], fan])
+            for di, d in enumerate(dirs):
+                if (int(si), di) in tried:
+                    continue
+                run = _run_along(reps, free, si, d, tol_cover, w, opts.max_segment_length_mm)
+                if run is not None and len(run[0]) >= 1:
+                    proposals.append((len(run[0]), -int(si), di, run, d))
+        if not proposals:
+            break
+        proposals.sort(key=lambda p: (-p[0], p[1], p[2]))
+        placed = False
+        for count, neg_si, di, (members, s0, s1, origin), d in proposals[:400]:
+            tried.add((-neg_si, di))
+            if count < max(1, int(np.floor(min_len / w))):
+                break
+            seg = _fit_segment(reps[members], d, min_len, opts.max_segment_length_mm)
+            seg = _validated(seg, checker, chosen, sep, min_len)
+            if seg is None:
+                continue
+            a, b = seg
+            if np.linalg.norm(b - entry_c) < np.linalg.norm(a - entry_c):
+                a, b = b, a  # tip = the end farther from the entry centre
+            # a channel must be able to leave the segment's proximal end: else try the other orientation
+            if not has_exit(a, normalize(a - b), checker, ch.min_bend_radius_mm):
+                if not has_exit(b, normalize(b - a), checker, ch.min_bend_radius_mm):
+                    continue
+                a, b = b, a
+            tip = b
+            start = a
+            pos = dwell_positions_on_segment(start, tip, step)
+            if len(pos) < opts.min_dwells_per_segment:
+                continue
+            dseg = _dist_to_segment(reps, start, tip)
+            newly = (dseg <= tol_cover) & ~covered
+            if not newly.any():
+                continue
+            covered |= dseg <= tol_cover
+            blocked |= dseg < sep
+            chosen.append((start, tip))
+            segments.append(DwellSegment(len(segments), frozen(start), frozen(tip), frozen(normalize(tip - start)),
+                                         pos, frozen(np.nonzero(newly)[0], dtype=int)))
+            placed = True
+            break
+        if not placed:
+            break
+    return segments, covered
+
+
+def has_exit(p_mm, t, checker, min_bend_radius_mm: float, *, length_mm: float = 4.0) -> bool:
+    """Cheap reachability pre-check: can an arc of radius >= r_min leave state (p, t) for ``length_mm``?
+    Tries the straight continuation and the sharpest turns in 8 directions."""
+    from .geometry import _any_perpendicular, sample_arc
+
+    e1 = _any_perpendicular(np.asarray(t)[None])[0]
+    e2 = np.cross(t, e1)
+    for k, ang in enumerate([None, *np.linspace(0, 2 * np.pi, 8, endpoint=False)]):
+        n = e1 if ang is None else np.cos(ang) * e1 + np.sin(ang) * e2
+        kappa = 0.0 if ang is None else 1.0 / min_bend_radius_mm
+        pts, _ = sample_arc(np.asarray(p_mm, dtype=float), np.asarray(t, dtype=float), n, kappa, length_mm, 0.25)
+        if checker.points_ok(pts[1:]):
+            return True
+    return False
+
+
+def _run_along(reps, free, si, d, tol, w, max_len):
+    """Free voxels near the line through reps[si] along d, as the contiguous run (gaps <= 1.5 w) around si."""
+    rel = reps[free] - reps[si]
+    s = rel @ d
+    perp = np.linalg.norm(rel - s[:, None] * d, axis=1)
+    near = perp <= tol
+    if not near.any():
+        return None
+    idx = free[near]
+    s = s[near]
+    order = np.argsort(s)
+    s = s[order]
+    idx = idx[order]
+    k0 = int(np.searchsorted(s, 0.0))
+    k0 = min(max(k0, 0), len(s) - 1)
+    lo = hi = k0
+    while lo > 0 and s[lo] - s[lo - 1] <= 1.5 * w and s[hi] - s[lo - 1] <= max_len:
+        lo -= 1
+    while hi < len(s) - 1 and s[hi + 1] - s[hi] <= 1.5 * w and s[hi + 1] - s[lo] <= max_len:
+        hi += 1
+    return idx[lo:hi + 1], s[lo], s[hi], reps[si]
+
+
+def _fit_segment(points, d, min_len, max_len):
+    """Least-squares line through points (direction kept near d), spanning their projections (>= min_len)."""
+    c = points.mean(axis=0)
+    if len(points) >= 2:
+        u = np.linalg.svd(points - c, full_matrices=False)[2][0]
+        if abs(u @ d) > 0.9:
+            d = u if u @ d > 0 else -u
+    s = (points - c) @ d
+    s0, s1 = float(s.min()), float(s.max())
+    L = s1 - s0
+    if L < min_len:
+        pad = 0.5 * (min_len - L)
+        s0 -= pad
+        s1 += pad
+    if s1 - s0 > max_len:
+        mid = 0.5 * (s0 + s1)
+        s0, s1 = mid - max_len / 2, mid + max_len / 2
+    return c + s0 * d, c + s1 * d
+
+
+def _validated(seg, checker, chosen, sep, min_len):
+    """The segment if it is a valid channel piece; else try it shortened from either end; else None."""
+    a, b = seg
+    for _ in range(6):
+        L = float(np.linalg.norm(b - a))
+        if L < min_len - 1e-9:
+            return None
+        n = max(2, int(np.ceil(L / 0.25)) + 1)
+        pts = a + np.linspace(0, 1, n)[:, None] * (b - a)
+        ok = checker.free_mask(pts)
+        if chosen:
+            P0 = np.array([c[0] for c in chosen])
+            P1 = np.array([c[1] for c in chosen])
+            dmin = segment_segment_distance(np.repeat(a[None], len(P0), 0), np.repeat(b[None], len(P0), 0), P0, P1)
+            if dmin.min() < sep:
+                return None
+        if ok.all():
+            return a, b
+        bad = np.nonzero(~ok)[0]
+        # trim from the end where the violations are
+        if bad.mean() > n / 2:
+            b = a + (b - a) * max(0.0, (bad.min() - 1) / (n - 1))
+        else:
+            a = a + (b - a) * min(1.0, (bad.max() + 1) / (n - 1))
+    return None
+
+
+def _dist_to_segment(points, a, b):
+    ab = b - a
+    s = np.clip((points - a) @ ab / (ab @ ab), 0, 1)
+    return np.linalg.norm(points - (a + s[:, None] * ab), axis=1)

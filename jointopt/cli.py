@@ -1,0 +1,125 @@
+"""Command line: argv -> pipeline; exceptions -> exit codes (2 = bad input, 1 = verification failed)."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from .status import CaseError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True,
+                  help="jointopt: customized 3D-printed brachytherapy implants with curvature-constrained channels.")
+console = Console()
+err_console = Console(stderr=True)
+
+
+def _fail(msg: str, code: int = 2):
+    err_console.print(f"error: {msg}", markup=False, highlight=False)
+    raise typer.Exit(code)
+
+
+@app.command()
+def solve(case_file: Path = typer.Argument(..., help="case YAML"),
+          method: str = typer.Option("rrt", help="rrt"),
+          out: Optional[Path] = typer.Option(None, help="output directory (default out/<case>/<method>)"),
+          seed: Optional[int] = typer.Option(None, help="override planner.seed")):
+    """Plan channels for a case and write plan.json, implant.stl, channels.stl and summary.md."""
+    from .case import load_case
+    from .pipeline import METHODS, solve as run
+
+    if method not in METHODS:
+        _fail(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if seed is not None and seed < 0:
+        _fail(f"--seed: expected a non-negative integer, got {seed}")
+    try:
+        case = load_case(case_file)
+    except CaseError as exc:
+        _fail(str(exc))
+    if seed is not None:
+        case = case.with_seed(seed)
+    out_dir = out if out is not None else Path("out") / case.name / method
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=False) as bar:
+        task = bar.add_task("preparing", total=None)
+
+        def progress(kind, k, n, res):
+            if kind == "start":
+                bar.update(task, description="planning channels", total=max(n, 1), completed=0)
+            else:
+                bar.update(task, advance=1, description=f"segment {k + 1}/{n}: {res.status.value}")
+
+        plan, written = run(case, method=method, out_dir=out_dir, progress=progress)
+    _print_plan(plan)
+    console.print(f"wrote {written}")
+
+
+def _print_plan(plan: dict) -> None:
+    st = plan["stats"]
+    t = Table(title=f"{plan['case']['name']} / {plan['method']}: {st['reached']} of {st['segments']} segments "
+                    f"reached, {st['dwell_positions']} dwell positions")
+    for col in ("channel", "segment", "length mm", "min bend r mm", "min clearance mm", "dwells"):
+        t.add_column(col, justify="right")
+    for c in plan["channels"]:
+        r = c["min_bend_radius_mm"]
+        t.add_row(str(c["id"]), str(c["segment"]), f"{c['length_mm']:.1f}", "inf" if r is None else f"{r:.1f}",
+                  "-" if c["min_clearance_mm"] is None else f"{c['min_clearance_mm']:.2f}", str(len(c["dwell_positions_mm"])))
+    console.print(t)
+    for u in plan["unreached"]:
+        console.print(f"unreached segment {u['segment']}: {u['reason']}", markup=False)
+    v = plan.get("verification", {})
+    console.print(f"verification: {'passed' if v.get('passed') else 'FAILED'}; printable implant watertight: "
+                  f"{plan.get('printable', {}).get('watertight')}; time {sum(plan['timings_s'].values()):.1f} s")
+
+
+@app.command()
+def verify(plan_file: Path = typer.Argument(..., help="plan.json"),
+           case_file: Optional[Path] = typer.Option(None, "--case", help="case YAML (default: the one named in the plan)")):
+    """Re-check every geometric rule of a plan with exact mesh distances; exit 1 naming each violation."""
+    from .case import load_case
+    from .evaluate import verify_channels
+
+    try:
+        plan = json.loads(Path(plan_file).read_text())
+    except FileNotFoundError:
+        _fail(f"{plan_file}: plan file not found")
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        _fail(f"{plan_file}: not valid JSON ({exc})")
+    if not isinstance(plan, dict) or plan.get("schema") != "jointopt.plan/1":
+        _fail(f"{plan_file}: schema: expected 'jointopt.plan/1'")
+    path = case_file or Path(plan.get("case", {}).get("file", ""))
+    try:
+        case = load_case(path)
+    except CaseError as exc:
+        _fail(str(exc))
+    ch = plan.get("channel", {})
+    for key in ("diameter_mm", "min_bend_radius_mm", "wall_mm", "max_entry_angle_deg"):
+        if key in ch and abs(float(ch[key]) - float(getattr(case.channel, key))) > 1e-9:
+            console.print(f"note: plan channel.{key} = {ch[key]} differs from the case ({getattr(case.channel, key)});"
+                          " checking against the case", markup=False)
+    viol, checks = verify_channels(case, plan.get("channels", []))
+    for v in viol:
+        console.print(f"VIOLATION {v}", markup=False)
+    n = len(plan.get("channels", []))
+    if viol:
+        console.print(f"{len(viol)} violation(s) in {n} channel(s)")
+        raise typer.Exit(1)
+    mc = min((c.min_clearance_mm for c in checks), default=float("nan"))
+    console.print(f"ok: {n} channel(s) pass every rule (min clearance {mc:.3f} mm)")
+
+
+def main() -> None:  # console script entry point
+    try:
+        app()
+    except CaseError as exc:  # safety net: bad input never shows a traceback
+        err_console.print(f"error: {exc}", markup=False)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

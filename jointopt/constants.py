@@ -1,0 +1,41 @@
+"""Documented tolerances and defaults, in one place (lengths in mm, angles in degrees where named ``_deg``)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class Tolerances:
+    #: entry point may lie this far off the base plane / outside the entry disk radius (mm)
+    entry_plane_mm: float = 1e-3
+    #: an entry centre may be at most this far from the implant surface (case validation, mm)
+    entry_center_surface_mm: float = 0.5
+    #: |normal| must be within this of 1
+    unit_normal: float = 1e-3
+    #: verification may accept a clearance or separation this much below the rule (mm); covers float round-off
+    verify_distance_mm: float = 1e-3
+    #: relative tolerance on the bend radius in verification (turning-angle estimate is exact on arcs)
+    verify_bend_radius_rel: float = 1e-6
+    #: entry angle tolerance in verification (deg)
+    verify_entry_angle_deg: float = 1e-3
+    #: largest allowed spacing of a plan's axis points (mm)
+    axis_spacing_mm: float = 0.5
+    #: dwell positions must lie this close to the channel axis (mm)
+    dwell_on_axis_mm: float = 1e-3
+    #: volume (mm^3) of intersection above which a target counts as overlapping the implant
+    overlap_volume_mm3: float = 1e-2
+
+
+TOL = Tolerances()
+
+#: exemption radius around the entry disk, in units of the required wall clearance: the base surface within
+#: ``entry.radius_mm + clearance`` of the entry centre is where lumens pierce the base and is not a wall.
+ENTRY_EXEMPT_EXTRA_CLEARANCES = 1.0
+
+#: distance from the closed channel tip (axis end) to the first (distal-most) dwell position (mm): the source
+#: capsule's distal half; typical Ir-192 HDR capsules are 3.5-5 mm long with the active core centred 2-2.5 mm
+#: from the tip.
+TIP_TO_FIRST_DWELL_MM = 2.5
+
+#: the lumen is extended this far outside the base along the entry tangent so the boolean opens it cleanly (mm)
+LUMEN_BASE_OVERSHOOT_MM = 2.0

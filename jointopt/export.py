@@ -1,0 +1,132 @@
+"""Outputs: plan.json (schema ``jointopt.plan/1``, see docs/plan-format.md), the printable implant, the channel
+meshes and summary.md, written atomically (a failed run leaves no half-written output directory)."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import igl
+import numpy as np
+import trimesh
+
+from .constants import LUMEN_BASE_OVERSHOOT_MM
+from .meshops import carve, from_manifold, lumen_manifold
+
+PLAN_SCHEMA = "jointopt.plan/1"
+
+
+def channel_dict(ch, *, dwell_times_s=None, min_clearance_mm=None) -> dict:
+    return {
+        "id": int(ch.id),
+        "segment": int(ch.segment_id),
+        "origin": ch.origin,
+        "axis_mm": np.asarray(ch.axis_mm).tolist(),
+        "dwell_positions_mm": np.asarray(ch.dwell_positions_mm).tolist(),
+        "dwell_directions": np.asarray(ch.dwell_directions).tolist(),
+        "dwell_times_s": None if dwell_times_s is None else [float(x) for x in dwell_times_s],
+        "length_mm": ch.length_mm,
+        "min_bend_radius_mm": _finite_or_none(ch.min_bend_radius_mm),
+        "min_clearance_mm": min_clearance_mm,
+        "pieces": [{"length_mm": p.length_mm, "bend_radius_mm": _finite_or_none(p.bend_radius_mm)}
+                   for p in ch.pieces],
+    }
+
+
+def segment_dict(s) -> dict:
+    return {"id": int(s.id), "start_mm": s.start_mm.tolist(), "tip_mm": s.tip_mm.tolist(),
+            "direction": s.direction.tolist(), "dwell_positions_mm": s.dwell_positions_mm.tolist()}
+
+
+def _finite_or_none(x):
+    return float(x) if np.isfinite(x) else None
+
+
+def build_printable(implant: trimesh.Trimesh, channels, diameter_mm: float):
+    """Implant minus every lumen, the union of the lumens, and checks: watertight, and each lumen open (every
+    axis point, from the entry through the base to the tip, lies outside the printed body).
+
+    Returns ``(carved, lumens_mesh, report)``."""
+    lumens = [lumen_manifold(c.axis_mm, diameter_mm, base_overshoot_mm=LUMEN_BASE_OVERSHOOT_MM) for c in channels]
+    carved = carve(implant, lumens)
+    import manifold3d
+
+    union = manifold3d.Manifold.batch_boolean(lumens, manifold3d.OpType.Add) if lumens else None
+    lumens_mesh = from_manifold(union) if union is not None else trimesh.Trimesh()
+    report = {"watertight": bool(carved.is_watertight), "volume_mm3": float(carved.volume),
+              "implant_volume_mm3": float(implant.volume), "lumens_open": []}
+    V = np.asarray(carved.vertices, dtype=np.float64)
+    F = np.asarray(carved.faces, dtype=np.int64)
+    for c in channels:
+        axis = np.asarray(c.axis_mm)
+        t0 = (axis[1] - axis[0]) / np.linalg.norm(axis[1] - axis[0])
+        probe = np.vstack([axis[0] - 0.5 * t0, axis])  # just outside the base, then the whole axis
+        w = np.asarray(igl.fast_winding_number(V, F, probe)) if len(F) else np.zeros(len(probe))
+        report["lumens_open"].append(bool(np.all(w < 0.5)))
+    return carved, lumens_mesh, report
+
+
+def write_outputs(out_dir: Path, plan: dict, files: dict[str, object], summary_md: str) -> Path:
+    """Write plan.json, meshes (trimesh objects, by file name) and summary.md into ``out_dir`` atomically:
+    everything goes to a temporary sibling directory that replaces ``out_dir`` only when complete."""
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        for name, mesh in files.items():
+            mesh.export(tmp / name)
+        (tmp / "summary.md").write_text(summary_md)
+        (tmp / "plan.json").write_text(json.dumps(plan, indent=1, allow_nan=False))
+        old = None
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old.{os.getpid()}")
+            os.replace(out_dir, old)
+        os.replace(tmp, out_dir)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def summary_markdown(plan: dict) -> str:
+    lines = [f"# {plan['case']['name']} — method `{plan['method']}`", ""]
+    st = plan["stats"]
+    lines += [f"- segments: {st['segments']}, reached: {st['reached']}, dwell positions: {st['dwell_positions']}",
+              f"- total wall time: {sum(plan['timings_s'].values()):.2f} s", ""]
+    if plan.get("printable"):
+        p = plan["printable"]
+        lines += [f"- printable implant: watertight = {p['watertight']}, lumens open = "
+                  f"{sum(p['lumens_open'])}/{len(p['lumens_open'])}", ""]
+    lines += ["| channel | segment | length (mm) | min bend radius (mm) | min clearance (mm) | dwells |",
+              "|---:|---:|---:|---:|---:|---:|"]
+    for c in plan["channels"]:
+        r = c["min_bend_radius_mm"]
+        lines.append(f"| {c['id']} | {c['segment']} | {c['length_mm']:.1f} | {'inf' if r is None else f'{r:.1f}'} | "
+                     f"{c['min_clearance_mm'] if c['min_clearance_mm'] is None else round(c['min_clearance_mm'], 2)} | "
+                     f"{len(c['dwell_positions_mm'])} |")
+    if plan["unreached"]:
+        lines += ["", "## Unreached segments", ""]
+        lines += [f"- segment {u['segment']}: {u['reason']}" for u in plan["unreached"]]
+    if plan.get("coverage"):
+        lines += ["", "## Coverage: smallest delta (mm) with Q(n, delta) = 100 %", "",
+                  "| target | n=1 | n=5 | n=12 | n=20 |", "|---|---:|---:|---:|---:|"]
+        for t, row in plan["coverage"].items():
+            cells = ["N/A" if row[k] is None else f"{row[k]:.2f}" for k in ("1", "5", "12", "20")]
+            lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    if plan.get("dose"):
+        d = plan["dose"]
+        lines += ["", "## Dose (TG-43)", "", f"source {d['source']}, S_K {d['air_kerma_strength_U']} U, "
+                  f"total dwell time {d['total_dwell_time_s']:.1f} s, optimizer {d['optimizer']['solver']} "
+                  f"({d['optimizer']['status']})", "", "| target | V100 % | V150 % | V200 % | D90 Gy | D98 Gy |",
+                  "|---|---:|---:|---:|---:|---:|"]
+        for t, m in d["targets"].items():
+            lines.append(f"| {t} | {m['V100']:.1f} | {m['V150']:.1f} | {m['V200']:.1f} | {m['D90']:.2f} | {m['D98']:.2f} |")
+        lines += ["", "| OAR | D2cc Gy | D1cc Gy | D0.1cc Gy | limit Gy | within |", "|---|---:|---:|---:|---:|---|"]
+        for o, m in d["oars"].items():
+            lines.append(f"| {o} | {m['D2cc']:.2f} | {m['D1cc']:.2f} | {m['D0.1cc']:.2f} | {m['d2cc_limit_gy']:.2f} | "
+                         f"{'yes' if m['within_limit'] else 'NO'} |")
+    return "\n".join(lines) + "\n"

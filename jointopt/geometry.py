@@ -1,0 +1,247 @@
+"""Pure geometry on numpy arrays (lengths in mm, case frame).
+
+Circular-arc steering follows Garg et al. 2013, eqs. 3-6 (after Patil & Alterovitz 2010). A state is a
+position ``p`` and a unit tangent ``t``; the twist ``phi`` of the seed's SE(3) frames is implicit because a
+channel is rotationally symmetric about its axis, so the next arc's plane is simply the plane spanned by ``t``
+and the target point. In the seed's local frame (z = tangent) with ``q = (x, y, z)``:
+
+* ``a = z`` is the distance along the tangent and ``b = sqrt(x^2 + y^2)`` the distance off it;
+* eq. 3: ``r = (a^2 + b^2) / (2 b)``, written here as the curvature ``kappa = 1 / r = 2 b / (a^2 + b^2)``;
+* eq. 5: ``theta = atan2(a, r - b) = atan2(a kappa, 1 - b kappa)`` and ``l = r theta``;
+* eq. 6: the reachability distance is ``l`` when ``r >= r_min`` and ``theta >= 0``, infinity otherwise.
+
+A straight line is the ``kappa = 0`` arc; every formula below has its small-curvature series so that
+straight and nearly straight arcs are exact.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+_KAPPA_SERIES = 1e-6  # below this curvature (1/mm) the series forms are used
+
+
+def normalize(v: np.ndarray, *, axis: int = -1) -> np.ndarray:
+    """Unit vectors along ``axis``; raises ValueError on a zero vector."""
+    v = np.asarray(v, dtype=float)
+    n = np.linalg.norm(v, axis=axis, keepdims=True)
+    if np.any(n == 0) or not np.all(np.isfinite(n)):
+        raise ValueError("cannot normalize a zero or non-finite vector")
+    return v / n
+
+
+def steer(p_mm: np.ndarray, t: np.ndarray, q_mm: np.ndarray):
+    """Circular arc from states ``(p, t)`` to the point ``q`` (seed eqs. 3-5), vectorized over states.
+
+    p_mm : (n, 3) float, start positions
+    t : (n, 3) float, unit start tangents
+    q_mm : (3,) or (n, 3) float, target point(s)
+
+    Returns ``(kappa, theta, length_mm, normal)``: curvature (1/mm, 0 for a straight line), turning angle (rad,
+    may be negative = behind), arc length (mm, ``inf`` where theta < 0) and the unit bending direction
+    (n, 3) (perpendicular to ``t``, towards the centre; any perpendicular for a straight line).
+    """
+    p_mm = np.atleast_2d(np.asarray(p_mm, dtype=float))
+    t = np.atleast_2d(np.asarray(t, dtype=float))
+    d = np.asarray(q_mm, dtype=float) - p_mm
+    a = np.einsum("ij,ij->i", d, t)
+    perp = d - a[:, None] * t
+    b = np.linalg.norm(perp, axis=1)
+    dist2 = a * a + b * b
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kappa = np.where(dist2 > 0, 2.0 * b / np.where(dist2 > 0, dist2, 1.0), 0.0)
+        theta = np.arctan2(a * kappa, 1.0 - b * kappa)
+        length = np.where(kappa > _KAPPA_SERIES, theta / np.where(kappa > 0, kappa, 1.0),
+                          a / np.maximum(1.0 - b * kappa, 1e-300))
+        normal = np.where(b[:, None] > 0, perp / np.where(b > 0, b, 1.0)[:, None], _any_perpendicular(t))
+    length = np.where(theta >= 0, length, np.inf)
+    return kappa, theta, length, normal
+
+
+def reachability_distance(p_mm, t, q_mm, min_bend_radius_mm: float) -> np.ndarray:
+    """Seed eq. 6: arc length from each state to ``q`` if reachable with radius >= r_min, else ``inf``.
+
+    Returns (n,) float. The start point itself (``q == p``) is at distance 0.
+    """
+    kappa, theta, length, _ = steer(p_mm, t, q_mm)
+    ok = (kappa <= 1.0 / min_bend_radius_mm * (1 + 1e-12)) & (theta >= 0)
+    return np.where(ok, length, np.inf)
+
+
+def arc_states(p_mm, t, normal, kappa: float, s_mm: np.ndarray):
+    """Positions and unit tangents at arc lengths ``s_mm`` along one arc.
+
+    p_mm, t, normal : (3,) float; kappa : 1/mm; s_mm : (k,) float. Returns ``(points (k, 3), tangents (k, 3))``.
+    Exact for every kappa >= 0 (series below 1e-6 / mm).
+    """
+    s = np.asarray(s_mm, dtype=float)[:, None]
+    ks = kappa * s
+    if kappa > _KAPPA_SERIES:
+        f_t = np.sin(ks) / kappa
+        f_n = (1.0 - np.cos(ks)) / kappa
+    else:
+        f_t = s * (1.0 - ks * ks / 6.0)
+        f_n = s * ks / 2.0 * (1.0 - ks * ks / 12.0)
+    points = p_mm[None, :] + f_t * t[None, :] + f_n * normal[None, :]
+    tangents = np.cos(ks) * t[None, :] + np.sin(ks) * normal[None, :]
+    return points, tangents
+
+
+def arc_end(p_mm, t, normal, kappa: float, length_mm: float):
+    """End state ``(p, t)`` of one arc (see :func:`arc_states`)."""
+    pts, tans = arc_states(p_mm, t, normal, kappa, np.array([length_mm]))
+    return pts[0], tans[0] / np.linalg.norm(tans[0])
+
+
+def sample_arc(p_mm, t, normal, kappa: float, length_mm: float, spacing_mm: float):
+    """Points along an arc, both ends included, spacing <= ``spacing_mm``. Returns ``(points, tangents)``."""
+    n = max(1, int(np.ceil(length_mm / spacing_mm - 1e-9)))
+    return arc_states(p_mm, t, normal, kappa, np.linspace(0.0, length_mm, n + 1))
+
+
+def _chords_and_angles(polyline_mm: np.ndarray):
+    d = np.diff(np.asarray(polyline_mm, dtype=float), axis=0)
+    ln = np.linalg.norm(d, axis=1)
+    u = d / np.where(ln > 0, ln, 1.0)[:, None]
+    cosang = np.clip(np.einsum("ij,ij->i", u[:-1], u[1:]), -1.0, 1.0)
+    sinang = np.linalg.norm(np.cross(u[:-1], u[1:]), axis=1)
+    return ln, np.arctan2(sinang, cosang)
+
+
+def turning_radii(polyline_mm: np.ndarray) -> np.ndarray:
+    """Discrete bend radius at each interior vertex: ``c / (2 sin(angle / 2))`` with ``c`` the mean of the two
+    adjacent chords and ``angle`` the turning angle between them (mm). Returns (k - 2,), ``inf`` where straight.
+
+    Exact for points evenly spaced on a circle; with unequal chords it errs low (never reports a bend gentler
+    than it is). Use :func:`bend_radius_ok` to *decide* whether a polyline respects a minimum radius.
+    """
+    ln, ang = _chords_and_angles(polyline_mm)
+    mean_len = 0.5 * (ln[:-1] + ln[1:])
+    with np.errstate(divide="ignore"):
+        return np.where(ang > 1e-12, mean_len / (2.0 * np.sin(0.5 * ang)), np.inf)
+
+
+def bend_radius_ok(polyline_mm: np.ndarray, min_bend_radius_mm: float, *, rel_tol: float = 1e-9) -> np.ndarray:
+    """Per interior vertex: is the turning angle achievable with curvature <= 1 / r_min?
+
+    For a curve of circular arcs with arc junctions at vertices, each chord's direction is the tangent at its
+    arc midpoint, so the turning angle at a vertex is at most the curvature integral between the two chord
+    midpoints. An arc of radius >= r_min over a chord ``c`` is at most ``2 r_min asin(c / (2 r_min))`` long,
+    hence the exact test ``angle <= asin(c1 / 2 r_min) + asin(c2 / 2 r_min)``.
+    """
+    ln, ang = _chords_and_angles(polyline_mm)
+    r = min_bend_radius_mm
+    limit = np.arcsin(np.clip(ln[:-1] / (2 * r), 0, 1)) + np.arcsin(np.clip(ln[1:] / (2 * r), 0, 1))
+    return ang <= limit * (1 + rel_tol) + 1e-12
+
+
+def polyline_length(polyline_mm: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(polyline_mm, axis=0), axis=1).sum())
+
+
+def densify_polyline(polyline_mm: np.ndarray, spacing_mm: float) -> np.ndarray:
+    """Insert points on each segment so that no spacing exceeds ``spacing_mm``; original vertices kept."""
+    pts = [polyline_mm[:1]]
+    for a, b in zip(polyline_mm[:-1], polyline_mm[1:]):
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / spacing_mm - 1e-9)))
+        f = np.linspace(0.0, 1.0, n + 1)[1:, None]
+        pts.append(a + f * (b - a))
+    return np.vstack(pts)
+
+
+def segment_segment_distance(p0, p1, q0, q1) -> np.ndarray:
+    """Exact distance between segments ``[p0, p1]`` and ``[q0, q1]``, vectorized over rows (k, 3) -> (k,)."""
+    p0, p1, q0, q1 = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (p0, p1, q0, q1))
+    d1 = p1 - p0
+    d2 = q1 - q0
+    r = p0 - q0
+    a = np.einsum("ij,ij->i", d1, d1)
+    e = np.einsum("ij,ij->i", d2, d2)
+    f = np.einsum("ij,ij->i", d2, r)
+    c = np.einsum("ij,ij->i", d1, r)
+    b = np.einsum("ij,ij->i", d1, d2)
+    denom = a * e - b * b
+    eps = 1e-18
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = np.where(denom > eps * np.maximum(a * e, eps), np.clip((b * f - c * e) / denom, 0.0, 1.0), 0.0)
+        s = np.where(a <= eps, 0.0, s)
+        tnum = b * s + f
+        t = np.where(e > eps, tnum / np.where(e > eps, e, 1.0), 0.0)
+        # clamp t and recompute s where needed
+        t_lo = t < 0.0
+        t_hi = t > 1.0
+        t = np.clip(t, 0.0, 1.0)
+        s = np.where(t_lo & (a > eps), np.clip(-c / np.where(a > eps, a, 1.0), 0.0, 1.0), s)
+        s = np.where(t_hi & (a > eps), np.clip((b - c) / np.where(a > eps, a, 1.0), 0.0, 1.0), s)
+    cp = p0 + s[:, None] * d1
+    cq = q0 + t[:, None] * d2
+    return np.linalg.norm(cp - cq, axis=1)
+
+
+def polyline_polyline_distance(a_mm: np.ndarray, b_mm: np.ndarray) -> float:
+    """Exact smallest distance between two polylines (k, 3) and (l, 3), by segment pairs pruned with a KD-tree."""
+    from scipy.spatial import cKDTree
+
+    a0, a1 = a_mm[:-1], a_mm[1:]
+    b0, b1 = b_mm[:-1], b_mm[1:]
+    if len(a0) == 0 or len(b0) == 0:
+        pa = a_mm if len(a0) == 0 else a_mm
+        return float(cKDTree(b_mm).query(pa)[0].min())
+    # an upper bound from the vertices, then all segment pairs whose midpoints are close enough
+    upper = float(cKDTree(b_mm).query(a_mm)[0].min())
+    ha = 0.5 * np.linalg.norm(a1 - a0, axis=1).max()
+    hb = 0.5 * np.linalg.norm(b1 - b0, axis=1).max()
+    ma, mb = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    pairs = cKDTree(ma).query_ball_tree(cKDTree(mb), upper + ha + hb + 1e-9)
+    ii = np.repeat(np.arange(len(pairs)), [len(p) for p in pairs])
+    jj = np.fromiter((j for p in pairs for j in p), dtype=int, count=len(ii))
+    if len(ii) == 0:
+        return upper
+    return float(min(upper, segment_segment_distance(a0[ii], a1[ii], b0[jj], b1[jj]).min()))
+
+
+def points_to_polyline_distance(points_mm: np.ndarray, polyline_mm: np.ndarray) -> np.ndarray:
+    """Exact distance of each point (k, 3) to a polyline (l, 3)."""
+    a = polyline_mm[:-1]
+    b = polyline_mm[1:]
+    ab = b - a
+    L2 = np.einsum("ij,ij->i", ab, ab)
+    out = np.empty(len(points_mm))
+    for i0 in range(0, len(points_mm), 256):
+        p = points_mm[i0:i0 + 256, None, :]
+        s = np.clip(np.einsum("kij,ij->ki", p - a[None], ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
+        c = a[None] + s[..., None] * ab[None]
+        out[i0:i0 + 256] = np.linalg.norm(p - c, axis=2).min(axis=1)
+    return out
+
+
+def rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) taking unit vector ``u`` to unit vector ``v``."""
+    u = normalize(u)
+    v = normalize(v)
+    c = float(np.dot(u, v))
+    w = np.cross(u, v)
+    s = np.linalg.norm(w)
+    if s < 1e-12:
+        if c > 0:
+            return np.eye(3)
+        axis = _any_perpendicular(u[None])[0]
+        return 2.0 * np.outer(axis, axis) - np.eye(3)
+    k = w / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    ang = np.arctan2(s, c)
+    return np.eye(3) + np.sin(ang) * K + (1 - np.cos(ang)) * K @ K
+
+
+def _any_perpendicular(t: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to each row of ``t`` (n, 3)."""
+    t = np.atleast_2d(t)
+    helper = np.where(np.abs(t[:, [0]]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    v = np.cross(t, helper)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def frozen(a, dtype=float) -> np.ndarray:
+    """A read-only copy of ``a``."""
+    arr = np.array(a, dtype=dtype, copy=True)
+    arr.setflags(write=False)
+    return arr

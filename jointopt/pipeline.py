@@ -1,0 +1,119 @@
+"""Runs the stages in order; the only module that knows the order.
+
+load_case -> build_environment -> generate_candidates -> plan_layout (method) -> evaluate -> export
+"""
+from __future__ import annotations
+
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .candidates import generate_candidates
+from .case import Case, case_summary
+from .evaluate import COVERAGE_NS, coverage_radii, grid_points_in_mesh, verify_channels
+from .export import PLAN_SCHEMA, build_printable, channel_dict, segment_dict, summary_markdown, write_outputs
+from .planning import build_environment
+from .planning.layout import plan_layout
+
+METHODS = ("rrt",)
+
+#: target grid for the coverage metric (mm)
+COVERAGE_GRID_MM = 1.0
+
+
+class _Timer:
+    def __init__(self):
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def stage(self, name: str):
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
+
+
+def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None,
+          progress: Callable[[str, int, int, object], None] | None = None) -> tuple[dict, Path | None]:
+    """Plan one case with one method; returns ``(plan dict, output directory or None)``."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    timer = _Timer()
+    seed = case.planner.seed
+    with timer.stage("environment"):
+        env = build_environment(case, np.random.default_rng([seed, 1]))
+    with timer.stage("candidates"):
+        cands = generate_candidates(case, env, rng=np.random.default_rng([seed, 2]))
+    if progress:
+        progress("start", 0, len(cands.segments), None)
+    with timer.stage("channels"):
+        layout = plan_layout(case, env, cands.segments, seed=seed, method=method,
+                             progress=(lambda k, r: progress("segment", k, len(cands.segments), r)) if progress else None)
+    plan = _plan_dict(case, method, layout, cands, env, timer)
+    with timer.stage("verify"):
+        viol, checks = verify_channels(case, plan["channels"])
+    by_id = {c.channel_id: c for c in checks}
+    for c in plan["channels"]:
+        if c["id"] in by_id:
+            c["min_clearance_mm"] = by_id[c["id"]].min_clearance_mm
+    plan["verification"] = {"passed": not viol, "violations": viol}
+    with timer.stage("coverage"):
+        plan["coverage"], plan["coverage_points"] = _coverage(case, layout.channels)
+    with timer.stage("implant"):
+        carved, lumens, report = build_printable(case.implant.to_trimesh(), layout.channels, case.channel.diameter_mm)
+    plan["printable"] = report
+    plan["timings_s"] = dict(timer.timings)
+    written = None
+    if out_dir is not None:
+        files = {"implant.stl": carved}
+        if layout.channels:
+            files["channels.stl"] = lumens
+        plan["artifacts"] = {"implant_mesh": "implant.stl", "channels_mesh": "channels.stl" if layout.channels else None}
+        t0 = time.perf_counter()
+        plan["timings_s"]["export"] = 0.0
+        written = write_outputs(out_dir, plan, files, summary_markdown(plan))
+        plan["timings_s"]["export"] = time.perf_counter() - t0
+    return plan, written
+
+
+def _coverage(case: Case, channels) -> tuple[dict, dict]:
+    dwell = np.vstack([c.dwell_positions_mm for c in channels]) if channels else np.zeros((0, 3))
+    cov, npts = {}, {}
+    for t in case.targets:
+        pts = grid_points_in_mesh(t.mesh.to_trimesh(), COVERAGE_GRID_MM)
+        radii = coverage_radii(pts, dwell, COVERAGE_NS)
+        cov[t.name] = {str(k): v for k, v in radii.items()}
+        npts[t.name] = int(len(pts))
+    return cov, {"grid_mm": COVERAGE_GRID_MM, "points": npts}
+
+
+def _plan_dict(case: Case, method: str, layout, cands, env, timer) -> dict:
+    ch = case.channel
+    n_dwell = int(sum(len(c.dwell_positions_mm) for c in layout.channels))
+    return {
+        "schema": PLAN_SCHEMA,
+        "case": case_summary(case),
+        "method": method,
+        "seed": case.planner.seed,
+        "channel": {"diameter_mm": ch.diameter_mm, "min_bend_radius_mm": ch.min_bend_radius_mm,
+                    "wall_mm": ch.wall_mm, "max_entry_angle_deg": ch.max_entry_angle_deg},
+        "dwell": {"step_mm": case.dwell.step_mm, "source": case.dwell.source,
+                  "air_kerma_strength_U": case.dwell.air_kerma_strength_U},
+        "stats": {"segments": len(layout.segments), "reached": len(layout.channels), "dwell_positions": n_dwell,
+                  "marked_faces": cands.marked_faces, "marked_voxels": int(len(cands.voxel_points_mm)),
+                  "voxels_covered_fraction": cands.coverage_fraction,
+                  "clearance_grid_error_mm": env.field.error_mm, "planner_margin_mm": env.margin_mm},
+        "channels": [channel_dict(c) for c in layout.channels],
+        "segments": [segment_dict(s) for s in layout.segments],
+        "unreached": [{"segment": int(s), "reason": r} for s, r in layout.unreached],
+        "planner": [{"segment": int(s.id), "status": r.status.value, "iterations": r.iterations,
+                     "time_s": r.time_s, "tree_size": r.tree_size}
+                    for s, r in zip(layout.segments, layout.plan_results)],
+        "coverage": {},
+        "artifacts": {"implant_mesh": "implant.stl", "channels_mesh": "channels.stl"},
+        "timings_s": {},
+    }

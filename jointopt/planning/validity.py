@@ -1,0 +1,274 @@
+"""Clearance of channel axes: a signed-distance grid for planning, exact distances for checks.
+
+Sign convention (written once): ``clearance_mm(p) > 0`` inside the free space, equal to the distance to the
+nearest wall (implant surface outside the entry exemption, or a void); negative outside.
+
+The entry exemption: lumens pierce the base inside E, so the part of the base within
+``entry.radius_mm + clearance`` of the entry centre is not a wall. Points in a thin slab just below that disk
+count as inside, so the field is smooth across E; the planner separately requires every axis point to be on
+or above the base plane.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import igl
+import numpy as np
+import trimesh
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from ..constants import ENTRY_EXEMPT_EXTRA_CLEARANCES
+from ..records import EntryZone, MeshData
+
+_BIG = 1e3
+
+
+@dataclass(frozen=True, slots=True)
+class WallModel:
+    """Exact clearance queries (slow-ish, batched): the walls of the free space as triangle soups."""
+
+    implant_vertices: np.ndarray
+    implant_faces: np.ndarray
+    wall_vertices: np.ndarray  # implant surface minus the entry exemption disk (an open soup)
+    wall_faces: np.ndarray
+    void_meshes: tuple[tuple[np.ndarray, np.ndarray], ...]
+    entry: EntryZone
+    exempt_radius_mm: float
+    slab_mm: float
+
+    def clearance_mm(self, points_mm: np.ndarray, *, band_mm: float = np.inf,
+                     grid_shape: tuple[int, int, int] | None = None) -> np.ndarray:
+        """Exact clearance of points (k, 3) -> (k,), clipped to +-``band_mm``.
+
+        Exact distances are only computed within the band (libigl's bounded queries); beyond it the sign is
+        found by the winding number or, when ``grid_shape`` says the points are a C-ordered grid, by
+        flood-filling the far region from its neighbours (much faster).
+        """
+        P = np.ascontiguousarray(points_mm, dtype=np.float64)
+        if len(P) == 0:
+            return np.zeros(0)
+        B = float(band_mm) if np.isfinite(band_mm) else 1e6
+        value = _signed_bounded(P, self.implant_vertices, self.implant_faces, B, grid_shape)
+        # near the entry the exempt disk is not a wall: use the distance to the rest of the surface
+        h = (P - self.entry.center_mm) @ self.entry.inward
+        radial = np.linalg.norm((P - self.entry.center_mm) - h[:, None] * self.entry.inward, axis=1)
+        near = (radial <= self.exempt_radius_mm + B) & (h <= B) & (h >= -self.slab_mm)
+        if near.any():
+            Pn = P[near]
+            d_wall = _unsigned(Pn, self.wall_vertices, self.wall_faces, B)
+            in_slab = (h[near] <= 0) & (radial[near] <= self.exempt_radius_mm)
+            value[near] = np.where((value[near] > 0) | in_slab, d_wall, value[near])
+        for V, F in self.void_meshes:
+            lo = V.min(axis=0) - B
+            hi = V.max(axis=0) + B
+            sel = np.all((P >= lo) & (P <= hi), axis=1)
+            if sel.any():
+                dv = -_signed_bounded(P[sel], V, F, B, None)  # positive outside the void
+                value[sel] = np.minimum(value[sel], dv)
+        return np.clip(value, -B, B)
+
+    def height_mm(self, points_mm: np.ndarray) -> np.ndarray:
+        """Signed height above the base plane at E (positive into the implant)."""
+        return (np.asarray(points_mm) - self.entry.center_mm) @ self.entry.inward
+
+
+def build_wall_model(implant: MeshData, voids: tuple[MeshData, ...], entry: EntryZone, clearance_mm: float,
+                     *, slab_mm: float = 3.0) -> WallModel:
+    """Cut the entry exemption disk out of the implant surface (base faces near E are subdivided to 0.25 mm
+    first, so the disk edge is resolved to that size; the cut is conservative: a face is removed only when
+    all of it lies inside the exemption radius)."""
+    exempt = entry.radius_mm + ENTRY_EXEMPT_EXTRA_CLEARANCES * clearance_mm
+    V = np.asarray(implant.vertices_mm, dtype=np.float64)
+    F = np.asarray(implant.faces, dtype=np.int64)
+    tm = trimesh.Trimesh(V, F, process=False)
+    fn = tm.face_normals
+    c = entry.center_mm
+    fh = ((V[F] - c) @ entry.inward)  # (f, 3) heights of face vertices
+    on_base = (fn @ entry.normal > 1 - 1e-6) & (np.abs(fh).max(axis=1) < 1e-4 * max(1.0, tm.scale))
+    vr = np.linalg.norm((V - c) - ((V - c) @ entry.inward)[:, None] * entry.inward, axis=1)
+    near = on_base & (vr[F].min(axis=1) < exempt + 1.0)
+    base_sub_v, base_sub_f = trimesh.remesh.subdivide_to_size(V, F[near], max_edge=0.25)
+    r_sub = np.linalg.norm((base_sub_v - c) - ((base_sub_v - c) @ entry.inward)[:, None] * entry.inward, axis=1)
+    keep_sub = r_sub[base_sub_f].max(axis=1) > exempt
+    rest = F[~near]
+    wall_v = np.vstack([V, base_sub_v])
+    wall_f = np.vstack([rest, base_sub_f[keep_sub] + len(V)])
+    voids_ = tuple((np.asarray(v.vertices_mm, dtype=np.float64), np.asarray(v.faces, dtype=np.int64)) for v in voids)
+    return WallModel(V, F, wall_v, wall_f, voids_, entry, float(exempt), float(slab_mm))
+
+
+@dataclass(frozen=True, slots=True)
+class ClearanceField:
+    """Trilinear lookup in a clearance grid computed exactly at its nodes.
+
+    ``error_mm`` is the largest interpolation error measured against exact values near the walls; the planner
+    adds it to every clearance requirement.
+    """
+
+    origin_mm: np.ndarray
+    spacing_mm: float
+    values_mm: np.ndarray  # (nx, ny, nz), clipped to +-band
+    band_mm: float
+    error_mm: float
+    walls: WallModel
+
+    def __call__(self, points_mm: np.ndarray) -> np.ndarray:
+        idx = (np.atleast_2d(points_mm) - self.origin_mm) / self.spacing_mm
+        return ndimage.map_coordinates(self.values_mm, idx.T, order=1, mode="constant", cval=-self.band_mm)
+
+    @property
+    def bounds_mm(self) -> np.ndarray:
+        hi = self.origin_mm + (np.array(self.values_mm.shape) - 1) * self.spacing_mm
+        return np.array([self.origin_mm, hi])
+
+
+def build_clearance_field(walls: WallModel, *, spacing_mm: float, band_mm: float,
+                          rng: np.random.Generator, n_error_samples: int = 4000) -> ClearanceField:
+    """Grid over the implant's box (+2 nodes), exact values at the nodes, error measured near the walls."""
+    lo = walls.implant_vertices.min(axis=0) - 2 * spacing_mm
+    hi = walls.implant_vertices.max(axis=0) + 2 * spacing_mm
+    shape = np.ceil((hi - lo) / spacing_mm).astype(int) + 1
+    axes = [lo[i] + spacing_mm * np.arange(shape[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    values = walls.clearance_mm(grid, band_mm=band_mm, grid_shape=tuple(shape)).reshape(shape)
+    field = ClearanceField(lo, float(spacing_mm), values, float(band_mm), 0.0, walls)
+    # measure the interpolation error where it matters: points whose clearance is near the band's inner part
+    pts = lo + rng.random((n_error_samples * 4, 3)) * (hi - lo)
+    approx = field(pts)
+    # (only where axes may go: on or above the base plane; below it the slab is a deliberate discontinuity)
+    sel = (np.abs(approx) < band_mm - spacing_mm) & (walls.height_mm(pts) >= 0)
+    pts = pts[sel][:n_error_samples]
+    err = float(np.abs(field(pts) - walls.clearance_mm(pts, band_mm=band_mm)).max()) if len(pts) else spacing_mm
+    # a sample maximum underestimates the true maximum: keep a 25 % safety factor
+    return ClearanceField(lo, float(spacing_mm), values, float(band_mm), 1.25 * err, walls)
+
+
+class ChannelObstacles:
+    """Axes of channels already placed (and reserved segments), as points at <= ``spacing_mm`` for KD queries.
+
+    ``min_distance`` is a lower bound on the distance to the true polylines after the point-sampling
+    correction sqrt(d^2 - (s/2)^2)."""
+
+    def __init__(self, spacing_mm: float = 0.25):
+        self.spacing_mm = spacing_mm
+        self._chunks: list[np.ndarray] = []
+        self._tree: cKDTree | None = None
+
+    def add_polyline(self, polyline_mm: np.ndarray) -> None:
+        from ..geometry import densify_polyline
+
+        self._chunks.append(densify_polyline(np.asarray(polyline_mm, dtype=float), self.spacing_mm))
+        self._tree = cKDTree(np.vstack(self._chunks))
+
+    def copy_with(self, polyline_mm: np.ndarray | None) -> "ChannelObstacles":
+        out = ChannelObstacles(self.spacing_mm)
+        out._chunks = list(self._chunks)
+        if polyline_mm is not None:
+            out.add_polyline(polyline_mm)
+        else:
+            out._tree = self._tree
+        return out
+
+    def min_distance(self, points_mm: np.ndarray) -> np.ndarray:
+        if self._tree is None:
+            return np.full(len(np.atleast_2d(points_mm)), np.inf)
+        d, _ = self._tree.query(np.atleast_2d(points_mm))
+        return np.sqrt(np.maximum(d * d - (self.spacing_mm / 2) ** 2, 0.0))
+
+    @property
+    def empty(self) -> bool:
+        return self._tree is None
+
+
+def _unsigned(P, V, F, ub) -> np.ndarray:
+    """Unsigned distance to a triangle soup, values beyond ``ub`` reported as ``ub``."""
+    d, *_ = igl.signed_distance(P, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED,
+                                lower_bound=-ub, upper_bound=ub)
+    return np.where(np.isfinite(d), np.abs(d), ub)
+
+
+def _signed_bounded(P, V, F, B, grid_shape) -> np.ndarray:
+    """Distance to a closed mesh, positive inside, exact within +-B, +-B beyond."""
+    d, *_ = igl.signed_distance(P, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
+                                lower_bound=-B, upper_bound=B)
+    d = -np.asarray(d, dtype=float)
+    far = ~np.isfinite(d)
+    if far.any():
+        if grid_shape is not None:
+            d[far] = _flood_sign(d, far, grid_shape) * B
+        else:
+            w = np.asarray(igl.fast_winding_number(V, F, P[far]))
+            d[far] = np.where(w > 0.5, B, -B)
+    return d
+
+
+def _flood_sign(d: np.ndarray, far: np.ndarray, shape) -> np.ndarray:
+    """Sign of far grid nodes: each connected far region takes the sign of the near nodes bordering it."""
+    far3 = far.reshape(shape)
+    labels, n = ndimage.label(far3)
+    near_sign = np.where(far, 0.0, np.sign(d)).reshape(shape)
+    sign = np.zeros(n + 1)
+    for axis in range(3):
+        for shift in (1, -1):
+            nb = np.roll(near_sign, shift, axis=axis)
+            lab = labels
+            # ignore wrap-around
+            sl = [slice(None)] * 3
+            sl[axis] = slice(0, 1) if shift == 1 else slice(-1, None)
+            nb = nb.copy()
+            nb[tuple(sl)] = 0
+            m = (lab > 0) & (nb != 0)
+            np.add.at(sign, lab[m], nb[m])
+    out = np.sign(sign)[labels.reshape(-1)]
+    out[out == 0] = -1.0  # an isolated far region with no near neighbour lies outside (box corners)
+    return out[far]
+
+
+class ValidityChecker:
+    """Is a sampled channel-axis piece valid? Clearance from walls and voids (grid + measured error + margin),
+    on or above the base plane, and separated from the obstacle channels.
+
+    Points are checked at spacing ``check_spacing_mm`` (s); a set of points at spacing s whose distances to an
+    obstacle all exceed sqrt(D^2 + (s/2)^2) guarantees the whole polyline between them keeps distance D.
+    """
+
+    def __init__(self, field: ClearanceField, *, clearance_mm: float, separation_mm: float, margin_mm: float,
+                 obstacles: ChannelObstacles, check_spacing_mm: float):
+        self.field = field
+        self.clearance_mm = clearance_mm
+        self.separation_mm = separation_mm
+        self.margin_mm = margin_mm
+        self.obstacles = obstacles
+        self.check_spacing_mm = check_spacing_mm
+        half = check_spacing_mm / 2
+        self._wall_req = float(np.hypot(clearance_mm + margin_mm, half))
+        self._sep_req = float(np.hypot(separation_mm, half))
+
+    def with_obstacles(self, obstacles: ChannelObstacles) -> "ValidityChecker":
+        return ValidityChecker(self.field, clearance_mm=self.clearance_mm, separation_mm=self.separation_mm,
+                               margin_mm=self.margin_mm, obstacles=obstacles,
+                               check_spacing_mm=self.check_spacing_mm)
+
+    def points_ok(self, points_mm: np.ndarray) -> bool:
+        if not np.all(self.field(points_mm) >= self._wall_req):
+            return False
+        if not np.all(self.field.walls.height_mm(points_mm) >= -1e-9):
+            return False
+        if self.obstacles.empty:
+            return True
+        return bool(np.all(self.obstacles.min_distance(points_mm) >= self._sep_req))
+
+    def points_mask(self, points_mm: np.ndarray) -> np.ndarray:
+        """Per-point validity (same rules as :meth:`points_ok`)."""
+        ok = (self.field(points_mm) >= self._wall_req) & (self.field.walls.height_mm(points_mm) >= -1e-9)
+        if not self.obstacles.empty:
+            ok &= self.obstacles.min_distance(points_mm) >= self._sep_req
+        return ok
+
+    def free_mask(self, points_mm: np.ndarray) -> np.ndarray:
+        """Which sample points lie in the free space (for RRT sampling)."""
+        ok = (self.field(points_mm) >= self._wall_req) & (self.field.walls.height_mm(points_mm) >= 0)
+        if not self.obstacles.empty:
+            ok &= self.obstacles.min_distance(points_mm) >= self._sep_req
+        return ok
