@@ -13,7 +13,7 @@ import numpy as np
 import trimesh
 
 from .constants import LUMEN_BASE_OVERSHOOT_MM
-from .meshops import carve, from_manifold, lumen_manifold
+from .meshops import carve, lumen_manifold, to_stl_ready
 
 PLAN_SCHEMA = "jointopt.plan/1"
 
@@ -54,7 +54,7 @@ def build_printable(implant: trimesh.Trimesh, channels, diameter_mm: float):
     import manifold3d
 
     union = manifold3d.Manifold.batch_boolean(lumens, manifold3d.OpType.Add) if lumens else None
-    lumens_mesh = from_manifold(union) if union is not None else trimesh.Trimesh()
+    lumens_mesh = to_stl_ready(union) if union is not None else trimesh.Trimesh()
     report = {"watertight": bool(carved.is_watertight), "volume_mm3": float(carved.volume),
               "implant_volume_mm3": float(implant.volume), "lumens_open": []}
     V = np.asarray(carved.vertices, dtype=np.float64)

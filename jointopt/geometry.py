@@ -52,7 +52,10 @@ def steer(p_mm: np.ndarray, t: np.ndarray, q_mm: np.ndarray):
         theta = np.arctan2(a * kappa, 1.0 - b * kappa)
         length = np.where(kappa > _KAPPA_SERIES, theta / np.where(kappa > 0, kappa, 1.0),
                           a / np.maximum(1.0 - b * kappa, 1e-300))
-        normal = np.where(b[:, None] > 0, perp / np.where(b > 0, b, 1.0)[:, None], _any_perpendicular(t))
+        normal = perp / np.where(b > 0, b, 1.0)[:, None]
+    straight = b <= 0
+    if straight.any():
+        normal[straight] = _any_perpendicular(t[straight])
     length = np.where(theta >= 0, length, np.inf)
     return kappa, theta, length, normal
 

@@ -5,10 +5,11 @@ import manifold3d
 import numpy as np
 import trimesh
 
-from .geometry import turning_radii
 
 #: facets of the spheres whose hulls make a lumen (multiple of 4); 24 keeps the radius error < 1 %
 LUMEN_SPHERE_SEGMENTS = 24
+#: the printed lumen follows the axis by chords that stay within this of it (mm; well below printer resolution)
+LUMEN_MAX_SAGITTA_MM = 0.05
 
 
 def to_manifold(mesh: trimesh.Trimesh) -> manifold3d.Manifold:
@@ -24,7 +25,7 @@ def from_manifold(m: manifold3d.Manifold) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.asarray(mesh.vert_properties)[:, :3], np.asarray(mesh.tri_verts), process=False)
 
 
-def simplify_axis(axis_mm: np.ndarray, *, max_sagitta_mm: float = 0.01) -> np.ndarray:
+def simplify_axis(axis_mm: np.ndarray, *, max_sagitta_mm: float = LUMEN_MAX_SAGITTA_MM) -> np.ndarray:
     """Drop axis points where the polyline stays within ``max_sagitta_mm`` of the chord (for tube building)."""
     axis_mm = np.asarray(axis_mm, dtype=float)
     keep = [0]
@@ -68,11 +69,30 @@ def lumen_manifold(axis_mm: np.ndarray, diameter_mm: float, *, base_overshoot_mm
 
 
 def carve(implant: trimesh.Trimesh, lumens: list[manifold3d.Manifold]) -> trimesh.Trimesh:
-    """Implant minus every lumen (watertight by construction of manifold3d)."""
+    """Implant minus every lumen, ready for a float32 STL (see :func:`to_stl_ready`)."""
     body = to_manifold(implant)
     if lumens:
         body = manifold3d.Manifold.batch_boolean([body, *lumens], manifold3d.OpType.Subtract)
-    return from_manifold(body)
+    return to_stl_ready(body)
 
 
-__all__ = ["to_manifold", "from_manifold", "lumen_manifold", "carve", "simplify_axis", "turning_radii"]
+def to_stl_ready(m: manifold3d.Manifold) -> trimesh.Trimesh:
+    """A mesh that stays watertight after the float32 rounding of STL files.
+
+    Booleans leave edges of 1e-8 mm; STL stores float32 coordinates, which merges such vertices and breaks the
+    2-manifold. So snap the vertices to float32 first, merge coincident ones, drop the triangles that became
+    degenerate, and rebuild the manifold (manifold3d checks it is still an oriented 2-manifold). If it is not,
+    the unsnapped mesh is returned and the caller's watertight check reports the problem.
+    """
+    mesh = m.to_mesh64()
+    v = np.asarray(mesh.vert_properties)[:, :3].astype(np.float32)
+    uniq, inv = np.unique(v, axis=0, return_inverse=True)
+    tv = inv.reshape(-1)[np.asarray(mesh.tri_verts)]
+    keep = (tv[:, 0] != tv[:, 1]) & (tv[:, 1] != tv[:, 2]) & (tv[:, 0] != tv[:, 2])
+    snapped = manifold3d.Manifold(manifold3d.Mesh(vert_properties=uniq, tri_verts=tv[keep].astype(np.uint32)))
+    if snapped.status() != manifold3d.Error.NoError:
+        return from_manifold(m)
+    out = snapped.to_mesh()
+    return trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3].astype(np.float64), np.asarray(out.tri_verts),
+                           process=False)
+

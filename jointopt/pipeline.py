@@ -73,10 +73,7 @@ def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None,
         if layout.channels:
             files["channels.stl"] = lumens
         plan["artifacts"] = {"implant_mesh": "implant.stl", "channels_mesh": "channels.stl" if layout.channels else None}
-        t0 = time.perf_counter()
-        plan["timings_s"]["export"] = 0.0
         written = write_outputs(out_dir, plan, files, summary_markdown(plan))
-        plan["timings_s"]["export"] = time.perf_counter() - t0
     return plan, written
 
 

@@ -57,8 +57,9 @@ class WallModel:
         if near.any():
             Pn = P[near]
             d_wall = _unsigned(Pn, self.wall_vertices, self.wall_faces, B)
-            in_slab = (h[near] <= 0) & (radial[near] <= self.exempt_radius_mm)
-            value[near] = np.where((value[near] > 0) | in_slab, d_wall, value[near])
+            # (1e-6 mm: points on the base plane count as inside despite round-off, e.g. after a rigid transform)
+            in_slab = (h[near] <= 1e-6) & (radial[near] <= self.exempt_radius_mm)
+            value[near] = np.where((value[near] > -1e-6) | in_slab, d_wall, value[near])
         for V, F in self.void_meshes:
             lo = V.min(axis=0) - B
             hi = V.max(axis=0) + B
@@ -86,8 +87,10 @@ def build_wall_model(implant: MeshData, voids: tuple[MeshData, ...], entry: Entr
     c = entry.center_mm
     fh = ((V[F] - c) @ entry.inward)  # (f, 3) heights of face vertices
     on_base = (fn @ entry.normal > 1 - 1e-6) & (np.abs(fh).max(axis=1) < 1e-4 * max(1.0, tm.scale))
-    vr = np.linalg.norm((V - c) - ((V - c) @ entry.inward)[:, None] * entry.inward, axis=1)
-    near = on_base & (vr[F].min(axis=1) < exempt + 1.0)
+    near = on_base.copy()
+    if on_base.any():
+        closest = trimesh.triangles.closest_point(V[F[on_base]], np.repeat(c[None], int(on_base.sum()), 0))
+        near[on_base] = np.linalg.norm(closest - c, axis=1) < exempt + 1.0
     base_sub_v, base_sub_f = trimesh.remesh.subdivide_to_size(V, F[near], max_edge=0.25)
     r_sub = np.linalg.norm((base_sub_v - c) - ((base_sub_v - c) @ entry.inward)[:, None] * entry.inward, axis=1)
     keep_sub = r_sub[base_sub_f].max(axis=1) > exempt
@@ -170,10 +173,11 @@ class ChannelObstacles:
             out._tree = self._tree
         return out
 
-    def min_distance(self, points_mm: np.ndarray) -> np.ndarray:
+    def min_distance(self, points_mm: np.ndarray, *, upper_bound_mm: float = np.inf) -> np.ndarray:
+        """Lower bound on the distance to the obstacle polylines; ``inf`` beyond ``upper_bound_mm`` (faster)."""
         if self._tree is None:
             return np.full(len(np.atleast_2d(points_mm)), np.inf)
-        d, _ = self._tree.query(np.atleast_2d(points_mm))
+        d, _ = self._tree.query(np.atleast_2d(points_mm), distance_upper_bound=upper_bound_mm + self.spacing_mm)
         return np.sqrt(np.maximum(d * d - (self.spacing_mm / 2) ** 2, 0.0))
 
     @property
@@ -257,18 +261,18 @@ class ValidityChecker:
             return False
         if self.obstacles.empty:
             return True
-        return bool(np.all(self.obstacles.min_distance(points_mm) >= self._sep_req))
+        return bool(np.all(self.obstacles.min_distance(points_mm, upper_bound_mm=self._sep_req) >= self._sep_req))
 
     def points_mask(self, points_mm: np.ndarray) -> np.ndarray:
         """Per-point validity (same rules as :meth:`points_ok`)."""
         ok = (self.field(points_mm) >= self._wall_req) & (self.field.walls.height_mm(points_mm) >= -1e-9)
         if not self.obstacles.empty:
-            ok &= self.obstacles.min_distance(points_mm) >= self._sep_req
+            ok &= self.obstacles.min_distance(points_mm, upper_bound_mm=self._sep_req) >= self._sep_req
         return ok
 
     def free_mask(self, points_mm: np.ndarray) -> np.ndarray:
         """Which sample points lie in the free space (for RRT sampling)."""
         ok = (self.field(points_mm) >= self._wall_req) & (self.field.walls.height_mm(points_mm) >= 0)
         if not self.obstacles.empty:
-            ok &= self.obstacles.min_distance(points_mm) >= self._sep_req
+            ok &= self.obstacles.min_distance(points_mm, upper_bound_mm=self._sep_req) >= self._sep_req
         return ok

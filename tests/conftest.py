@@ -1,0 +1,78 @@
+"""Shared fixtures: the bundled case, small synthetic cases written on the fly, hypothesis profile."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import yaml
+from hypothesis import settings
+
+ROOT = Path(__file__).resolve().parents[1]
+GYN1 = ROOT / "cases" / "gyn1.yaml"
+
+settings.register_profile("ci", max_examples=60, deadline=None, derandomize=True)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+def box_mesh(extents, center) -> trimesh.Trimesh:
+    m = trimesh.creation.box(extents=extents)
+    m.apply_translation(center)
+    return m
+
+
+def write_case(tmp: Path, *, implant: trimesh.Trimesh, targets: dict, oars: dict | None = None,
+               voids: list | None = None, entry=None, overrides: dict | None = None, name="boxcase") -> Path:
+    """Write a case directory (STL + YAML) and return the YAML path. ``overrides`` update the YAML dict."""
+    d = tmp / name
+    d.mkdir(parents=True, exist_ok=True)
+    implant.export(d / "implant.stl")
+    doc = {
+        "name": name,
+        "implant": {"mesh": f"{name}/implant.stl", "voids": []},
+        "entry": entry or {"center_mm": [0.0, 0.0, 0.0], "normal": [0.0, 0.0, -1.0], "radius_mm": 8.0},
+        "targets": [], "oars": [],
+        "channel": {"diameter_mm": 2.5, "min_bend_radius_mm": 10, "max_entry_angle_deg": 30, "wall_mm": 1.0},
+        "dwell": {"step_mm": 5.0, "source": "GammaMedPlus-HDR", "air_kerma_strength_U": 40700},
+        "planner": {"seed": 0},
+    }
+    for i, v in enumerate(voids or []):
+        v.export(d / f"void{i}.stl")
+        doc["implant"]["voids"].append(f"{name}/void{i}.stl")
+    for tname, (mesh, rx) in targets.items():
+        mesh.export(d / f"{tname}.stl")
+        doc["targets"].append({"name": tname, "mesh": f"{name}/{tname}.stl", "prescription_gy": rx})
+    for oname, (mesh, lim) in (oars or {}).items():
+        mesh.export(d / f"{oname}.stl")
+        doc["oars"].append({"name": oname, "mesh": f"{name}/{oname}.stl", "d2cc_limit_gy": lim})
+    for key, val in (overrides or {}).items():
+        node = doc
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node[p]
+        if val is _DELETE:
+            node.pop(parts[-1], None)
+        else:
+            node[parts[-1]] = val
+    path = tmp / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+_DELETE = object()
+
+
+@pytest.fixture
+def box_case(tmp_path):
+    """An open 40 x 40 x 60 mm box implant (base at z = 0) with a small target beside its +x wall."""
+    implant = box_mesh([40, 40, 60], [0, 0, 30])
+    target = trimesh.creation.icosphere(subdivisions=2, radius=6.0)
+    target.apply_translation([20 + 7.5, 0, 40])
+    return write_case(tmp_path, implant=implant, targets={"tumor": (target, 7.0)})
+
+
+@pytest.fixture(scope="session")
+def rng():
+    return np.random.default_rng(12345)

@@ -1,0 +1,113 @@
+"""End-to-end: the bundled gyn1 case (regression on counts) and other anatomies in the same format."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from jointopt import phantoms
+from jointopt.case import load_case
+from jointopt.geometry import rotation_between
+from jointopt.pipeline import solve
+
+from conftest import GYN1, ROOT
+
+GOLDEN = json.loads((ROOT / "tests" / "golden" / "gyn1_rrt.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def gyn1_plan(tmp_path_factory):
+    out = tmp_path_factory.mktemp("gyn1") / "rrt"
+    plan, written = solve(load_case(GYN1), method="rrt", out_dir=out)
+    return plan, written
+
+
+def _check_plan(plan, written):
+    assert plan["verification"]["passed"], plan["verification"]["violations"]
+    assert plan["printable"]["watertight"] and all(plan["printable"]["lumens_open"])
+    for u in plan["unreached"]:
+        assert u["reason"]
+    if written is not None:
+        m = trimesh.load(written / "implant.stl")
+        assert m.is_watertight and m.volume > 0
+        on_disk = json.loads((written / "plan.json").read_text())
+        assert on_disk["schema"] == "jointopt.plan/1"
+        for c in on_disk["channels"]:
+            axis = np.asarray(c["axis_mm"])
+            assert np.linalg.norm(np.diff(axis, axis=0), axis=1).max() <= 0.5 + 1e-9
+
+
+@pytest.mark.slow
+def test_gyn1_meets_the_seed_targets(gyn1_plan):
+    plan, written = gyn1_plan
+    _check_plan(plan, written)
+    st = plan["stats"]
+    g = GOLDEN["rrt"]
+    assert st["segments"] >= 10
+    assert st["reached"] >= 0.9 * st["segments"]
+    for key in ("segments", "reached", "dwell_positions"):
+        assert abs(st[key] - g[key]["value"]) <= g[key]["tolerance"], (key, st[key], g[key])
+
+
+@pytest.mark.slow
+def test_cli_verify_accepts_the_written_plan(gyn1_plan):
+    _, written = gyn1_plan
+    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "verify", str(written / "plan.json")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+@pytest.mark.slow
+def test_cli_verify_names_a_violation(gyn1_plan, tmp_path):
+    _, written = gyn1_plan
+    plan = json.loads((written / "plan.json").read_text())
+    axis = np.asarray(plan["channels"][0]["axis_mm"])
+    axis[len(axis) // 2] += np.array([0.0, 0.0, 30.0])  # a kink far out of the implant
+    plan["channels"][0]["axis_mm"] = axis.tolist()
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(plan))
+    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "verify", str(bad)], capture_output=True, text=True)
+    assert r.returncode == 1
+    assert "channel 0" in r.stdout and "VIOLATION" in r.stdout
+
+
+ANATOMIES = ["bent_canal", "voids", "narrow", "gyn1_rotated"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("which", ANATOMIES)
+def test_other_anatomies_verify_and_print(which, tmp_path):
+    if which == "bent_canal":
+        path = phantoms.write_bent_canal_case(tmp_path)
+    elif which == "voids":
+        path = phantoms.write_void_case(tmp_path)
+    elif which == "narrow":
+        path = phantoms.write_narrow_case(tmp_path)
+    else:
+        axis = np.array([0.3, -0.5, 0.8])
+        R = rotation_between(np.array([0, 0, 1.0]), axis / np.linalg.norm(axis))
+        path = phantoms.write_transformed_case(GYN1, tmp_path / "moved", R, np.array([100.0, -50.0, 20.0]))
+    case = load_case(path)
+    plan, written = solve(case, method="rrt", out_dir=tmp_path / "out")
+    _check_plan(plan, written)
+    assert plan["stats"]["segments"] >= 1
+
+
+def test_failed_run_leaves_no_output(tmp_path, monkeypatch):
+    """Atomic output: an exception while writing leaves neither the output nor a temporary directory."""
+    from jointopt import export
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    out = tmp_path / "o" / "rrt"
+    monkeypatch.setattr(export.json, "dumps", boom)
+    with pytest.raises(RuntimeError):
+        export.write_outputs(out, {"x": 1}, {}, "summary")
+    assert not out.exists()
+    assert list((tmp_path / "o").iterdir()) == []
