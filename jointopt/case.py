@@ -86,6 +86,7 @@ class PlannerSpec(_Block):
     entry_connect_attempts: Annotated[int, Field(ge=1)] = 4  # bias 2: tries to connect each new node to E
     check_spacing_mm: PosFloat = 0.25  # clearance checked along arcs at this spacing
     try_reversed: bool = True  # if a segment cannot be reached, try it travelled the other way
+    reserve_segments: bool = True  # channels also keep clear of segments not yet planned (addition to the seed)
     # clearance field
     sdf_spacing_mm: PosFloat = 0.75  # signed-distance grid spacing; its measured error is added to margins
     extra_margin_mm: NonNegFloat = 0.05  # added to the planner's clearance margin on top of the grid error

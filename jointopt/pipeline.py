@@ -52,6 +52,7 @@ def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None,
         progress("start", 0, len(cands.segments), None)
     with timer.stage("channels"):
         layout = plan_layout(case, env, cands.segments, seed=seed, method=method,
+                             reserve_segments=case.planner.reserve_segments,
                              progress=(lambda k, r: progress("segment", k, len(cands.segments), r)) if progress else None)
     plan = _plan_dict(case, method, layout, cands, env, timer)
     with timer.stage("verify"):

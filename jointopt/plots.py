@@ -1,0 +1,116 @@
+"""Pictures (matplotlib, Agg backend): 3D layouts, coverage curves Q(n, delta), DVHs."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection  # noqa: E402
+
+_COLORS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+
+
+def _add_mesh(ax, vertices, faces, color, alpha, max_faces=4000):
+    faces = np.asarray(faces)
+    if len(faces) > max_faces:
+        faces = faces[:: int(np.ceil(len(faces) / max_faces))]
+    coll = Poly3DCollection(np.asarray(vertices)[faces], facecolor=color, edgecolor="none", alpha=alpha)
+    ax.add_collection3d(coll)
+
+
+def plot_layout(case, channels: list[dict], path: Path, *, title: str = "", segments: list[dict] | None = None,
+                views=((20, -60), (20, 30))) -> Path:
+    """Implant (translucent), tumours (red), OARs (grey), channel axes and dwell positions; two views."""
+    fig = plt.figure(figsize=(6.0 * len(views), 6.0))
+    lo = case.implant.vertices_mm.min(axis=0)
+    hi = case.implant.vertices_mm.max(axis=0)
+    for t in case.targets:
+        lo = np.minimum(lo, t.mesh.vertices_mm.min(axis=0))
+        hi = np.maximum(hi, t.mesh.vertices_mm.max(axis=0))
+    for k, (elev, azim) in enumerate(views):
+        ax = fig.add_subplot(1, len(views), k + 1, projection="3d")
+        _add_mesh(ax, case.implant.vertices_mm, case.implant.faces, "#d9c7a5", 0.12)
+        for t in case.targets:
+            _add_mesh(ax, t.mesh.vertices_mm, t.mesh.faces, "#d62728", 0.35)
+        for v in case.voids:
+            _add_mesh(ax, v.vertices_mm, v.faces, "#7f7f7f", 0.4)
+        for i, c in enumerate(channels):
+            a = np.asarray(c["axis_mm"])
+            col = _COLORS[i % len(_COLORS)]
+            ax.plot(a[:, 0], a[:, 1], a[:, 2], color=col, lw=1.6)
+            d = np.asarray(c["dwell_positions_mm"]).reshape(-1, 3)
+            if len(d):
+                ax.scatter(d[:, 0], d[:, 1], d[:, 2], color=col, s=10, depthshade=False)
+        for s in segments or []:
+            a = np.array([s["start_mm"], s["tip_mm"]])
+            ax.plot(a[:, 0], a[:, 1], a[:, 2], color="k", lw=0.8, ls=":")
+        e = case.entry
+        ang = np.linspace(0, 2 * np.pi, 60)
+        u = np.cross(e.normal, [1.0, 0, 0])
+        if np.linalg.norm(u) < 0.1:
+            u = np.cross(e.normal, [0, 1.0, 0])
+        u /= np.linalg.norm(u)
+        v = np.cross(e.normal, u)
+        ring = e.center_mm + e.radius_mm * (np.cos(ang)[:, None] * u + np.sin(ang)[:, None] * v)
+        ax.plot(ring[:, 0], ring[:, 1], ring[:, 2], color="k", lw=1.0)
+        c = 0.5 * (lo + hi)
+        r = 0.5 * float((hi - lo).max())
+        ax.set_xlim(c[0] - r, c[0] + r)
+        ax.set_ylim(c[1] - r, c[1] + r)
+        ax.set_zlim(c[2] - r, c[2] + r)
+        ax.set_box_aspect((1, 1, 1))
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+        ax.set_zlabel("z (mm)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_coverage(curves: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]], path: Path, *, title: str) -> Path:
+    """Q (%) against delta (mm): ``curves[method][n] = (deltas_mm, q_percent)``; one panel per n."""
+    ns = sorted({n for per in curves.values() for n in per})
+    fig, axes = plt.subplots(1, len(ns), figsize=(5.2 * len(ns), 4.0), squeeze=False)
+    for ax, n in zip(axes[0], ns):
+        for i, (method, per) in enumerate(curves.items()):
+            if n in per:
+                d, q = per[n]
+                ax.plot(d, q, label=method, color=_COLORS[i % len(_COLORS)])
+        ax.set_xlabel("coverage radius delta (mm)")
+        ax.set_ylabel(f"Q(n={n}, delta) (%)")
+        ax.set_ylim(0, 101)
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_dvh(dvhs: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], path: Path, *, title: str) -> Path:
+    """Cumulative DVHs: ``dvhs[method][structure] = (dose_gy, volume_percent)``; one panel per structure."""
+    structures = sorted({s for per in dvhs.values() for s in per})
+    fig, axes = plt.subplots(1, len(structures), figsize=(4.6 * len(structures), 3.8), squeeze=False)
+    for ax, s in zip(axes[0], structures):
+        for i, (method, per) in enumerate(dvhs.items()):
+            if s in per:
+                d, v = per[s]
+                ax.plot(d, v, label=method, color=_COLORS[i % len(_COLORS)])
+        ax.set_title(s)
+        ax.set_xlabel("dose (Gy)")
+        ax.set_ylabel("volume (%)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)
