@@ -99,6 +99,32 @@ class PlannerSpec(_Block):
     max_segments: Annotated[int, Field(gt=0)] = 40
 
 
+class RingSpec(_Block):
+    """The standard ring applicator (current practice; seed Section V). Defaults after a common commercial
+    ring CT/MR set (ring outer diameters 26 / 30 / 34 mm, intrauterine tandem lengths 20-60 mm); the source path
+    runs ``source_path_inset_mm`` inside the ring's outer edge. Simplification: the ring plane is perpendicular
+    to the tandem, and the tandem runs along the cavity axis (the entry normal) through the ring's centre."""
+
+    ring_diameter_mm: PosFloat = 30.0
+    source_path_inset_mm: PosFloat = 3.5
+    ring_tube_diameter_mm: PosFloat = 6.0
+    tandem_length_mm: PosFloat = 40.0  # beyond the ring plane, into the uterine canal
+    parallel_catheters: Annotated[int, Field(ge=0)] = 0  # the optional vaginal catheters (usually 6)
+    cervix_mm: Vec3 | None = None  # ring centre on the cervix; default: where the cavity axis leaves the implant
+
+
+class LinearSpec(_Block):
+    """Straight channels (skew lines) from E (seed Section V): a greedy maximum-coverage choice."""
+
+    reach_tolerance_mm: PosFloat = 1.0  # a candidate dwell position is reached within this of a channel axis
+    entry_grid_mm: PosFloat = 1.5  # entry points tried on this grid over E
+
+
+class BaselinesSpec(_Block):
+    ring: RingSpec = RingSpec()
+    linear: LinearSpec = LinearSpec()
+
+
 class CaseSpec(_Block):
     name: str
     description: str = ""
@@ -109,6 +135,7 @@ class CaseSpec(_Block):
     channel: ChannelSpec = ChannelSpec()
     dwell: DwellSpec = DwellSpec()
     planner: PlannerSpec = PlannerSpec()
+    baselines: BaselinesSpec = BaselinesSpec()
 
     @field_validator("name")
     @classmethod

@@ -26,7 +26,7 @@ def _fail(msg: str, code: int = 2):
 
 @app.command()
 def solve(case_file: Path = typer.Argument(..., help="case YAML"),
-          method: str = typer.Option("rrt", help="rrt"),
+          method: str = typer.Option("rrt", help="ring, linear or rrt"),
           out: Optional[Path] = typer.Option(None, help="output directory (default out/<case>/<method>)"),
           seed: Optional[int] = typer.Option(None, help="override planner.seed")):
     """Plan channels for a case and write plan.json, implant.stl, channels.stl and summary.md."""
@@ -61,8 +61,9 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
 
 def _print_plan(plan: dict) -> None:
     st = plan["stats"]
-    t = Table(title=f"{plan['case']['name']} / {plan['method']}: {st['reached']} of {st['segments']} segments "
-                    f"reached, {st['dwell_positions']} dwell positions")
+    head = (f"{st['reached']} of {st['segments']} segments reached" if st["segments"] else
+            f"{len(plan['channels'])} applicator channels")
+    t = Table(title=f"{plan['case']['name']} / {plan['method']}: {head}, {st['dwell_positions']} dwell positions")
     for col in ("channel", "segment", "length mm", "min bend r mm", "min clearance mm", "dwells"):
         t.add_column(col, justify="right")
     for c in plan["channels"]:
@@ -72,9 +73,56 @@ def _print_plan(plan: dict) -> None:
     console.print(t)
     for u in plan["unreached"]:
         console.print(f"unreached segment {u['segment']}: {u['reason']}", markup=False)
+    for n in plan.get("notes", []):
+        console.print(n, markup=False)
     v = plan.get("verification", {})
-    console.print(f"verification: {'passed' if v.get('passed') else 'FAILED'}; printable implant watertight: "
-                  f"{plan.get('printable', {}).get('watertight')}; time {sum(plan['timings_s'].values()):.1f} s")
+    ver = "not applicable" if v.get("passed") is None else ("passed" if v["passed"] else "FAILED")
+    pr = plan.get("printable") or {}
+    console.print(f"verification: {ver}; printable implant watertight: {pr.get('watertight', 'n/a')}; "
+                  f"time {sum(plan['timings_s'].values()):.1f} s")
+
+
+@app.command()
+def compare(case_file: Path = typer.Argument(..., help="case YAML"),
+            methods: str = typer.Option("ring,linear,rrt", help="comma-separated methods"),
+            out: Path = typer.Option(Path("out"), help="output root: plans in OUT/<case>/<method>/, the "
+                                                       "comparison in OUT/<case>/compare/"),
+            seed: Optional[int] = typer.Option(None, help="override planner.seed")):
+    """Run several methods on one case; write the seed's Table I, coverage curves and layout pictures."""
+    from .case import load_case
+    from .compare import run_compare
+    from .pipeline import METHODS
+
+    names = [m.strip() for m in methods.split(",") if m.strip()]
+    bad = [m for m in names if m not in METHODS]
+    if not names or bad:
+        _fail(f"--methods: expected a comma-separated subset of {', '.join(METHODS)}, got {methods!r}")
+    try:
+        case = load_case(case_file)
+    except CaseError as exc:
+        _fail(str(exc))
+    if seed is not None:
+        case = case.with_seed(seed)
+    with console.status("comparing") as st:
+        res = run_compare(case, names, out,
+                          progress=lambda m, p: st.update(f"{m} done ({sum(p['timings_s'].values()):.1f} s)"))
+    t = Table(title=f"{case.name}: minimum delta (mm) for Q(n, delta) = 100 %")
+    for h in res["header"]:
+        t.add_column(h, justify="right")
+    for r in res["table_rows"]:
+        t.add_row(*r)
+    console.print(t)
+    from .compare import dose_table
+
+    dt = dose_table(case, res["plans"])
+    if dt:
+        t2 = Table(title="dose (TG-43)")
+        for h in dt[0]:
+            t2.add_column(h, justify="right")
+        for r in dt[1]:
+            t2.add_row(*r)
+        console.print(t2)
+    console.print(f"wrote {res['dir']}")
 
 
 @app.command()

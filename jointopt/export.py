@@ -97,6 +97,8 @@ def summary_markdown(plan: dict) -> str:
     st = plan["stats"]
     lines += [f"- segments: {st['segments']}, reached: {st['reached']}, dwell positions: {st['dwell_positions']}",
               f"- total wall time: {sum(plan['timings_s'].values()):.2f} s", ""]
+    for n in plan.get("notes", []):
+        lines.append(f"- {n}")
     if plan.get("printable"):
         p = plan["printable"]
         lines += [f"- printable implant: watertight = {p['watertight']}, lumens open = "

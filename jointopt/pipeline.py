@@ -17,8 +17,11 @@ from .evaluate import COVERAGE_NS, coverage_radii, grid_points_in_mesh, verify_c
 from .export import PLAN_SCHEMA, build_printable, channel_dict, segment_dict, summary_markdown, write_outputs
 from .planning import build_environment
 from .planning.layout import plan_layout
+from .baselines import plan_linear, plan_ring
 
-METHODS = ("rrt",)
+METHODS = ("ring", "linear", "rrt")
+#: methods whose channels are printed into the implant (and so must pass verification)
+PRINTED = ("linear", "rrt")
 
 #: target grid for the coverage metric (mm)
 COVERAGE_GRID_MM = 1.0
@@ -48,32 +51,47 @@ def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None,
         env = build_environment(case, np.random.default_rng([seed, 1]))
     with timer.stage("candidates"):
         cands = generate_candidates(case, env, rng=np.random.default_rng([seed, 2]))
-    if progress:
+    if progress and method == "rrt":
         progress("start", 0, len(cands.segments), None)
     with timer.stage("channels"):
-        layout = plan_layout(case, env, cands.segments, seed=seed, method=method,
-                             reserve_segments=case.planner.reserve_segments,
-                             progress=(lambda k, r: progress("segment", k, len(cands.segments), r)) if progress else None)
+        if method == "rrt":
+            layout = plan_layout(case, env, cands.segments, seed=seed, method=method,
+                                 reserve_segments=case.planner.reserve_segments,
+                                 progress=(lambda k, r: progress("segment", k, len(cands.segments), r)) if progress else None)
+        elif method == "linear":
+            layout = plan_linear(case, env, cands)
+        else:
+            layout = plan_ring(case, env)
     plan = _plan_dict(case, method, layout, cands, env, timer)
-    with timer.stage("verify"):
-        viol, checks = verify_channels(case, plan["channels"])
-    by_id = {c.channel_id: c for c in checks}
-    for c in plan["channels"]:
-        if c["id"] in by_id:
-            c["min_clearance_mm"] = by_id[c["id"]].min_clearance_mm
-    plan["verification"] = {"passed": not viol, "violations": viol}
+    carved = lumens = None
+    if method in PRINTED:
+        with timer.stage("verify"):
+            viol, checks = verify_channels(case, plan["channels"])
+        by_id = {c.channel_id: c for c in checks}
+        for c in plan["channels"]:
+            if c["id"] in by_id:
+                c["min_clearance_mm"] = by_id[c["id"]].min_clearance_mm
+        plan["verification"] = {"passed": not viol, "violations": viol}
+        with timer.stage("implant"):
+            carved, lumens, report = build_printable(case.implant.to_trimesh(), layout.channels,
+                                                     case.channel.diameter_mm)
+        plan["printable"] = report
+    else:
+        plan["verification"] = {"passed": None, "violations": [],
+                                "note": "applicator channels are not printed; the implant rules do not apply"}
+        plan["printable"] = None
     with timer.stage("coverage"):
         plan["coverage"], plan["coverage_points"] = _coverage(case, layout.channels)
-    with timer.stage("implant"):
-        carved, lumens, report = build_printable(case.implant.to_trimesh(), layout.channels, case.channel.diameter_mm)
-    plan["printable"] = report
     plan["timings_s"] = dict(timer.timings)
     written = None
     if out_dir is not None:
-        files = {"implant.stl": carved}
-        if layout.channels:
+        files = {}
+        if carved is not None:
+            files["implant.stl"] = carved
+        if layout.channels and lumens is not None:
             files["channels.stl"] = lumens
-        plan["artifacts"] = {"implant_mesh": "implant.stl", "channels_mesh": "channels.stl" if layout.channels else None}
+        plan["artifacts"] = {"implant_mesh": "implant.stl" if "implant.stl" in files else None,
+                             "channels_mesh": "channels.stl" if "channels.stl" in files else None}
         written = write_outputs(out_dir, plan, files, summary_markdown(plan))
     return plan, written
 
@@ -108,6 +126,7 @@ def _plan_dict(case: Case, method: str, layout, cands, env, timer) -> dict:
         "channels": [channel_dict(c) for c in layout.channels],
         "segments": [segment_dict(s) for s in layout.segments],
         "unreached": [{"segment": int(s), "reason": r} for s, r in layout.unreached],
+        "notes": list(layout.notes),
         "planner": [{"segment": int(s.id), "status": r.status.value, "iterations": r.iterations,
                      "time_s": r.time_s, "tree_size": r.tree_size}
                     for s, r in zip(layout.segments, layout.plan_results)],

@@ -21,10 +21,9 @@ GOLDEN = json.loads((ROOT / "tests" / "golden" / "gyn1_rrt.json").read_text())
 
 
 @pytest.fixture(scope="module")
-def gyn1_plan(tmp_path_factory):
-    out = tmp_path_factory.mktemp("gyn1") / "rrt"
-    plan, written = solve(load_case(GYN1), method="rrt", out_dir=out)
-    return plan, written
+def gyn1_plan(gyn1_compare):
+    res, out = gyn1_compare
+    return res["plans"]["rrt"], out / "gyn1" / "rrt"
 
 
 def _check_plan(plan, written):

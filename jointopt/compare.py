@@ -1,0 +1,147 @@
+"""`jointopt compare`: run several methods on one case and put them side by side (seed Table I and Fig. 9)."""
+from __future__ import annotations
+
+import csv
+import io
+import os
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .evaluate import COVERAGE_NS, coverage_curve, grid_points_in_mesh
+from .pipeline import COVERAGE_GRID_MM, solve
+from .plots import plot_coverage, plot_dvh, plot_layout
+
+DEFAULT_METHODS = ("ring", "linear", "rrt")
+CURVE_NS = (1, 12)
+
+
+def run_compare(case, methods, out_root: Path, progress=None) -> dict:
+    """Solve ``case`` with each method (plans in ``out_root/<case>/<method>/``) and write the comparison to
+    ``out_root/<case>/compare/`` atomically. Returns ``{"plans", "table_md", "table_rows", "dir"}``."""
+    out_root = Path(out_root)
+    plans = {}
+    for m in methods:
+        t0 = time.perf_counter()
+        plan, _ = solve(case, method=m, out_dir=out_root / case.name / m)
+        plan["_wall_s"] = time.perf_counter() - t0
+        plans[m] = plan
+        if progress:
+            progress(m, plan)
+    final = out_root / case.name / "compare"
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".compare.", dir=final.parent))
+    try:
+        rows, header = coverage_table(case, plans)
+        md = _markdown(case, plans, rows, header)
+        (tmp / "table1.md").write_text(md)
+        buf = io.StringIO()
+        w = csv.writer(buf)
+        w.writerow(header)
+        w.writerows(rows)
+        (tmp / "table1.csv").write_text(buf.getvalue())
+        _coverage_plots(case, plans, tmp)
+        for m, plan in plans.items():
+            plot_layout(case, plan["channels"], tmp / f"layout_{m}.png",
+                        title=f"{case.name}: {m} ({plan['stats']['dwell_positions']} dwell positions)")
+        if any(p.get("dose") for p in plans.values()):
+            _dose_outputs(case, plans, tmp)
+        if final.exists():
+            old = final.with_name(f".compare.old.{os.getpid()}")
+            os.replace(final, old)
+            shutil.rmtree(old, ignore_errors=True)
+        os.replace(tmp, final)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"plans": plans, "table_md": md, "table_rows": rows, "header": header, "dir": final}
+
+
+def coverage_table(case, plans: dict) -> tuple[list[list[str]], list[str]]:
+    """Seed Table I: rows target x n, columns methods, cells = minimum delta (mm) for 100 % coverage or N/A;
+    then a row of dwell-position counts."""
+    methods = list(plans)
+    header = ["target", "n", *methods]
+    rows = []
+    for t in case.targets:
+        for n in COVERAGE_NS:
+            row = [t.name, str(n)]
+            for m in methods:
+                v = plans[m]["coverage"][t.name][str(n)]
+                row.append("N/A" if v is None else f"{v:.2f}")
+            rows.append(row)
+    rows.append(["dwell positions", "", *[str(plans[m]["stats"]["dwell_positions"]) for m in methods]])
+    rows.append(["channels", "", *[str(len(plans[m]["channels"])) for m in methods]])
+    return rows, header
+
+
+def _markdown(case, plans, rows, header) -> str:
+    out = [f"# {case.name}: minimum coverage radius delta (mm) for Q(n, delta) = 100 %", "",
+           "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    pts = next(iter(plans.values()))["coverage_points"]
+    out += ["", f"Target points: {', '.join(f'{k} {v}' for k, v in pts['points'].items())} "
+                f"(grid {pts['grid_mm']} mm). N/A: fewer dwell positions than n."]
+    dose_rows = dose_table(case, plans)
+    if dose_rows:
+        h, body = dose_rows
+        out += ["", "## Dose (TG-43, dwell times from the same optimizer for every method)", "",
+                "| " + " | ".join(h) + " |", "|" + "---|" * len(h)]
+        out += ["| " + " | ".join(r) + " |" for r in body]
+    return "\n".join(out) + "\n"
+
+
+def dose_table(case, plans):
+    if not any(p.get("dose") for p in plans.values()):
+        return None
+    methods = list(plans)
+    h = ["metric", *methods]
+    body = []
+
+    def cell(m, f):
+        d = plans[m].get("dose")
+        try:
+            return f(d) if d else "N/A"
+        except (KeyError, TypeError):
+            return "N/A"
+
+    for t in case.targets:
+        for key, unit in (("V100", "%"), ("V150", "%"), ("D90", "Gy")):
+            body.append([f"{t.name} {key} ({unit})", *[cell(m, lambda d, t=t, k=key: f"{d['targets'][t.name][k]:.1f}"
+                                                           if unit == "%" else f"{d['targets'][t.name][k]:.2f}")
+                                                      for m in methods]])
+    for o in case.oars:
+        body.append([f"{o.name} D2cc (Gy, limit {o.d2cc_limit_gy:g})",
+                     *[cell(m, lambda d, o=o: f"{d['oars'][o.name]['D2cc']:.2f}") for m in methods]])
+    body.append(["total dwell time (s)", *[cell(m, lambda d: f"{d['total_dwell_time_s']:.1f}") for m in methods]])
+    body.append(["optimizer status", *[cell(m, lambda d: d["optimizer"]["status"]) for m in methods]])
+    return h, body
+
+
+def _coverage_plots(case, plans, out_dir: Path):
+    deltas = np.linspace(0, 120, 481)
+    for t in case.targets:
+        pts = grid_points_in_mesh(t.mesh.to_trimesh(), COVERAGE_GRID_MM)
+        curves = {}
+        for m, plan in plans.items():
+            dw = _dwell_array(plan)
+            curves[m] = {n: (deltas, coverage_curve(pts, dw, n, deltas)) for n in CURVE_NS}
+        plot_coverage(curves, out_dir / f"coverage_{t.name}.png", title=f"{case.name}: {t.name}")
+
+
+def _dose_outputs(case, plans, out_dir: Path):
+    dvhs = {}
+    for m, plan in plans.items():
+        d = plan.get("dose") or {}
+        if "dvh" in d:
+            dvhs[m] = {s: (np.asarray(v["dose_gy"]), np.asarray(v["volume_percent"])) for s, v in d["dvh"].items()}
+    if dvhs:
+        plot_dvh(dvhs, out_dir / "dvh.png", title=f"{case.name}: cumulative DVH")
+
+
+def _dwell_array(plan) -> np.ndarray:
+    arrs = [np.asarray(c["dwell_positions_mm"], dtype=float).reshape(-1, 3) for c in plan["channels"]]
+    return np.vstack(arrs) if arrs else np.zeros((0, 3))
