@@ -225,7 +225,7 @@ def _build(spec: CaseSpec, path: Path) -> Case:
     dup = {n for n in names if names.count(n) > 1}
     if dup:
         raise CaseError(f"{label}: targets/oars: expected unique names, got duplicate {sorted(dup)[0]!r}")
-    from .dose.sources import available_sources  # the dose package owns the source names
+    from .dose import available_sources  # the dose package owns the source names
 
     if spec.dwell.source not in available_sources():
         raise CaseError(f"{label}: dwell.source: expected one of {', '.join(available_sources())}, "
