@@ -120,6 +120,39 @@ class LinearSpec(_Block):
     entry_grid_mm: PosFloat = 1.5  # entry points tried on this grid over E
 
 
+class DoseSpec(_Block):
+    """Dose evaluation and dwell-time optimization (defaults documented in docs/case-format.md)."""
+
+    target_grid_mm: PosFloat = 1.0  # dose points inside each target on this grid
+    oar_grid_mm: PosFloat = 2.0  # ... and inside each OAR
+    body_grid_mm: PosFloat = 2.0  # tissue sample for COIN (outside the implant and the targets)
+    body_margin_mm: PosFloat = 15.0  # the tissue sample covers the targets' and implant's box plus this
+    optimizer: str = "lp"  # "lp" (IPSA penalty LP, Alterovitz 2006) or "dose_volume" (IPIP MILP, hard D2cc)
+    solver: str = "HIGHS"  # HIGHS (LP and MILP) or CLARABEL (LP only)
+    w_target_under: NonNegFloat = 5.0
+    w_target_over: NonNegFloat = 0.5
+    w_oar_over: NonNegFloat = 5.0
+    w_modulation: NonNegFloat = 0.05  # dwell-time modulation restriction between neighbours in a channel
+    max_target_factor: Annotated[float, Field(ge=1)] = 1.5  # target dose above this x prescription is penalized
+    max_dwell_time_s: PosFloat = 60.0  # upper bound per dwell (T_max of the dose-volume model)
+    max_optimization_points: Annotated[int, Field(gt=0)] = 3000  # per structure, in the dose-volume MILP
+    time_limit_s: PosFloat = 60.0
+
+    @field_validator("optimizer")
+    @classmethod
+    def _opt(cls, v: str) -> str:
+        if v not in ("lp", "dose_volume"):
+            raise ValueError("expected 'lp' or 'dose_volume'")
+        return v
+
+    @field_validator("solver")
+    @classmethod
+    def _solver(cls, v: str) -> str:
+        if v not in ("HIGHS", "CLARABEL"):
+            raise ValueError("expected 'HIGHS' or 'CLARABEL'")
+        return v
+
+
 class BaselinesSpec(_Block):
     ring: RingSpec = RingSpec()
     linear: LinearSpec = LinearSpec()
@@ -136,6 +169,7 @@ class CaseSpec(_Block):
     dwell: DwellSpec = DwellSpec()
     planner: PlannerSpec = PlannerSpec()
     baselines: BaselinesSpec = BaselinesSpec()
+    dose: DoseSpec = DoseSpec()
 
     @field_validator("name")
     @classmethod

@@ -28,7 +28,8 @@ def _fail(msg: str, code: int = 2):
 def solve(case_file: Path = typer.Argument(..., help="case YAML"),
           method: str = typer.Option("rrt", help="ring, linear or rrt"),
           out: Optional[Path] = typer.Option(None, help="output directory (default out/<case>/<method>)"),
-          seed: Optional[int] = typer.Option(None, help="override planner.seed")):
+          seed: Optional[int] = typer.Option(None, help="override planner.seed"),
+          dose: bool = typer.Option(True, help="optimize dwell times and evaluate TG-43 dose")):
     """Plan channels for a case and write plan.json, implant.stl, channels.stl and summary.md."""
     from .case import load_case
     from .pipeline import METHODS, solve as run
@@ -54,7 +55,7 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
             else:
                 bar.update(task, advance=1, description=f"segment {k + 1}/{n}: {res.status.value}")
 
-        plan, written = run(case, method=method, out_dir=out_dir, progress=progress)
+        plan, written = run(case, method=method, out_dir=out_dir, dose=dose, progress=progress)
     _print_plan(plan)
     console.print(f"wrote {written}")
 
@@ -75,6 +76,20 @@ def _print_plan(plan: dict) -> None:
         console.print(f"unreached segment {u['segment']}: {u['reason']}", markup=False)
     for n in plan.get("notes", []):
         console.print(n, markup=False)
+    d = plan.get("dose")
+    if d and d.get("targets"):
+        dt = Table(title=f"dose: {d['source']}, S_K {d['air_kerma_strength_U']:g} U, total dwell time "
+                         f"{d['total_dwell_time_s']:.1f} s, {d['optimizer']['name']} ({d['optimizer']['status']})")
+        for col in ("structure", "V100 %", "V150 %", "D90 Gy", "D2cc Gy", "limit Gy"):
+            dt.add_column(col, justify="right")
+        for name, m in d["targets"].items():
+            dt.add_row(name, f"{m['V100']:.1f}", f"{m['V150']:.1f}", f"{m['D90']:.2f}", "", "")
+        for name, m in d["oars"].items():
+            dt.add_row(name, "", "", "", f"{m['D2cc']:.2f}", f"{m['d2cc_limit_gy']:.2f}"
+                       + ("" if m["within_limit"] else " EXCEEDED"))
+        console.print(dt)
+    elif d:
+        console.print(f"dose: optimizer {d['optimizer']['status']} ({d['optimizer'].get('message', '')})", markup=False)
     v = plan.get("verification", {})
     ver = "not applicable" if v.get("passed") is None else ("passed" if v["passed"] else "FAILED")
     pr = plan.get("printable") or {}

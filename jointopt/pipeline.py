@@ -12,6 +12,7 @@ from typing import Callable
 import numpy as np
 
 from .candidates import generate_candidates
+from .dosimetry import plan_dose
 from .case import Case, case_summary
 from .evaluate import COVERAGE_NS, coverage_radii, grid_points_in_mesh, verify_channels
 from .export import PLAN_SCHEMA, build_printable, channel_dict, segment_dict, summary_markdown, write_outputs
@@ -40,9 +41,11 @@ class _Timer:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
 
 
-def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None,
+def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None, dose: bool = True,
           progress: Callable[[str, int, int, object], None] | None = None) -> tuple[dict, Path | None]:
-    """Plan one case with one method; returns ``(plan dict, output directory or None)``."""
+    """Plan one case with one method; returns ``(plan dict, output directory or None)``.
+
+    ``dose=False`` skips the dose stage (dwell times stay null), for geometry-only runs."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     timer = _Timer()
@@ -82,6 +85,12 @@ def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None,
         plan["printable"] = None
     with timer.stage("coverage"):
         plan["coverage"], plan["coverage_points"] = _coverage(case, layout.channels)
+    if dose:
+        with timer.stage("dose"):
+            plan["dose"], times = plan_dose(case, layout.channels)
+        if times is not None:
+            for c, t in zip(plan["channels"], times):
+                c["dwell_times_s"] = [float(x) for x in t]
     plan["timings_s"] = dict(timer.timings)
     written = None
     if out_dir is not None:

@@ -1,0 +1,95 @@
+"""The dose stage on a small case: schema of plan["dose"], dwell times, LP backends agree, metrics recompute."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from jointopt.candidates import dwell_positions_on_segment
+from jointopt.case import load_case
+from jointopt.dose import dose_gy
+from jointopt.dose.dvh import oar_metrics, target_metrics
+from jointopt.dosimetry import dose_points, plan_dose
+from jointopt.geometry import frozen
+from jointopt.planning.rrt import make_channel, _perp
+from jointopt.records import ArcPiece, DwellSegment
+
+from conftest import box_mesh, write_case
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("dose")
+    target = trimesh.creation.icosphere(subdivisions=2, radius=5.0)
+    target.apply_translation([27.0, 0, 40])
+    oar = box_mesh([10, 20, 20], [0, 32, 30])
+    path = write_case(tmp, implant=box_mesh([40, 40, 60], [0, 0, 30]), targets={"tumor": (target, 7.0)},
+                      oars={"organ": (oar, 4.0)})
+    case = load_case(path)
+    start, tip = np.array([15.0, 0, 30]), np.array([15.0, 0, 50])
+    d = (tip - start) / 20
+    seg = DwellSegment(0, frozen(start), frozen(tip), frozen(d), dwell_positions_on_segment(start, tip, 5.0))
+    lead = ArcPiece(frozen([15.0, 0, 0]), frozen(d), frozen(_perp(d)), 0.0, 30.0)
+    straight = ArcPiece(frozen(start), frozen(d), frozen(_perp(d)), 0.0, 20.0)
+    ch = make_channel(0, seg, [lead, straight], 0.5, origin="test")
+    return case, [ch]
+
+
+def test_dose_dict_has_the_documented_keys(small):
+    case, chans = small
+    d, times = plan_dose(case, chans)
+    for key in ("source", "air_kerma_strength_U", "grid_mm", "targets", "oars", "total_dwell_time_s", "optimizer"):
+        assert key in d
+    assert set(d["grid_mm"]) == {"target", "oar"}
+    t = d["targets"]["tumor"]
+    for key in ("V100", "V150", "V200", "D90", "D98", "mean", "COIN"):
+        assert key in t and t[key] is not None
+    o = d["oars"]["organ"]
+    for key in ("D2cc", "D1cc", "D0.1cc", "d2cc_limit_gy", "within_limit"):
+        assert key in o
+    assert {"solver", "status", "objective"} <= set(d["optimizer"])
+    assert d["optimizer"]["status"] == "optimal"
+    assert len(times) == 1 and len(times[0]) == len(chans[0].dwell_positions_mm)
+    assert np.all(times[0] >= 0) and np.isclose(times[0].sum(), d["total_dwell_time_s"])
+
+
+def test_metrics_recompute_from_the_dwell_times(small):
+    case, chans = small
+    d, times = plan_dose(case, chans)
+    dp = dose_points(case)
+    c = chans[0]
+    for name, pts, vox in zip(dp.names, dp.points_mm, dp.voxel_cm3):
+        dose = dose_gy(pts, c.dwell_positions_mm, c.dwell_directions, times[0], source=case.dwell.source,
+                       air_kerma_strength_U=case.dwell.air_kerma_strength_U)
+        if name == "tumor":
+            m = target_metrics(dose, vox, 7.0)
+            assert np.isclose(m["V100"], d["targets"][name]["V100"]) and np.isclose(m["D90"], d["targets"][name]["D90"])
+        else:
+            m = oar_metrics(dose, vox, 4.0)
+            assert np.isclose(m["D2cc"], d["oars"][name]["D2cc"])
+
+
+def test_highs_and_clarabel_agree(small):
+    case, chans = small
+    spec = case.spec.model_copy(update={"dose": case.spec.dose.model_copy(update={"solver": "CLARABEL"})})
+    other = case.__class__(case.name, case.description, case.path, spec, case.implant, case.voids, case.entry,
+                           case.targets, case.oars)
+    a, _ = plan_dose(case, chans)
+    b, _ = plan_dose(other, chans)
+    assert a["optimizer"]["solver"] == "HIGHS" and b["optimizer"]["solver"] == "CLARABEL"
+    assert abs(a["optimizer"]["objective"] - b["optimizer"]["objective"]) <= 1e-4 * max(1.0, abs(a["optimizer"]["objective"]))
+
+
+def test_dose_volume_optimizer_keeps_the_hard_d2cc_limit(small):
+    case, chans = small
+    d, times = plan_dose(case, chans, optimizer="dose_volume")
+    assert d["optimizer"]["name"] == "dose_volume"
+    assert d["optimizer"]["status"] in ("optimal", "time_limit")
+    # the model enforces the limit on its (sub)sampled points; allow the discretization slack of one voxel
+    assert d["oars"]["organ"]["D2cc"] <= 4.0 * 1.02
+
+
+def test_no_dwells_is_a_status(small):
+    case, _ = small
+    d, times = plan_dose(case, [])
+    assert times is None and d["optimizer"]["status"] == "infeasible"
