@@ -64,6 +64,14 @@ Clarabel 0.11):
   dual has one row per dwell position and solves 5-10x faster.  With
   ``formulation="auto"`` HIGHS solves the dual and reads the dwell times from
   its row duals; CLARABEL solves the primal (it was not faster on the dual).
+* cvxpy emits ``UserWarning("Solution may be inaccurate...")`` on limits; the
+  status already says so and the project's pytest turns warnings into
+  errors, so solver calls run under ``warnings.catch_warnings``.
+* ``canon_backend="SCIPY"`` compiles dense dose matrices ~1.7x faster than
+  cvxpy's default backend (20 000 x 500: 10 s instead of 17.5 s).
+* Calling ``get_problem_data`` for CLARABEL without ``solver_opts`` makes
+  ``unpack_results`` fail (``TypeError: argument of type 'NoneType'``); pass
+  the options to ``get_problem_data`` too.
 """
 
 from __future__ import annotations
@@ -377,7 +385,7 @@ def _rel_gap(objective: float, bound: float) -> float:
 # --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: identity equality
 class Structure:
     """A target or organ at risk sampled by dose points.
 
@@ -492,7 +500,8 @@ def subsample_structure(structure: Structure, max_points: int, *, seed: int = 0)
     """
     if not isinstance(structure, Structure):
         raise InputError("structure must be a Structure")
-    if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or max_points < 1:
+    if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) \
+            or max_points < 1:
         raise InputError(f"max_points must be an integer >= 1, got {max_points!r}")
     m = structure.n_points
     if m <= max_points:
@@ -572,7 +581,7 @@ class LPWeights:
         object.__setattr__(self, "max_factor", mf)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: identity equality
 class DwellTimeResult:
     """Result of :func:`optimize_dwell_times`.
 
@@ -619,7 +628,8 @@ def lp_penalty_objective(structures: Sequence[Structure], dwell_times_s, *,
         if s.kind == "target":
             p = s.prescription_gy
             total += weights.w_target_under * float(vol @ np.maximum(0.0, p - d))
-            total += weights.w_target_over * float(vol @ np.maximum(0.0, d - weights.max_factor * p))
+            over = np.maximum(0.0, d - weights.max_factor * p)
+            total += weights.w_target_over * float(vol @ over)
         else:
             total += weights.w_oar_over * float(vol @ np.maximum(0.0, d - s.limit_gy))
     if pairs.shape[0] and weights.w_modulation > 0:
@@ -851,10 +861,11 @@ class SelectionOptions:
     epsilon_time : float, default 1e-5
         Penalty per ``max_dwell_time_s`` of total dwell time: the objective
         subtracts ``epsilon_time * sum(t) / max_dwell_time_s``.
-    epsilon_channel : float, default 1e-4
+    epsilon_channel : float, default 1e-3
         Penalty per selected segment (objective subtracts
         ``epsilon_channel * sum(y)``); a segment must add more than this
-        V100 fraction to be chosen.
+        V100 fraction to be chosen.  Keep it above ``mip_rel_gap`` (times the
+        objective, ~1) so a superfluous segment cannot survive the gap test.
     target_weighting : {"volume", "mean"}, default "volume"
         "volume": V100 term = pooled covered volume / total target volume;
         "mean": the mean over targets of each target's V100 fraction.
@@ -865,8 +876,9 @@ class SelectionOptions:
         of it, the MIP-start dwell-time LP a quarter, the MILP the remainder
         (but at least 10 %), so the call may overrun by compile time and at
         most ~10 % of the limit.
-    mip_rel_gap : float, default 1e-4
-        HiGHS relative MIP gap |primal - dual| / |primal| for termination.
+    mip_rel_gap : float, default 5e-4
+        HiGHS relative MIP gap |primal - dual| / |primal| for termination
+        (HiGHS also applies its own absolute gap, 1e-6).
     compute_lp_bound : bool, default False
         Solve the LP relaxation first even without ``warm_start_from_lp``.
         Whenever the relaxation is solved its value is stored in ``lp_bound``
@@ -891,11 +903,11 @@ class SelectionOptions:
     """
 
     epsilon_time: float = 1e-5
-    epsilon_channel: float = 1e-4
+    epsilon_channel: float = 1e-3
     target_weighting: str = "volume"
     v150_factor: float = 1.5
     time_limit_s: float = 60.0
-    mip_rel_gap: float = 1e-4
+    mip_rel_gap: float = 5e-4
     compute_lp_bound: bool = False
     lp_bound_solver: str = "HIGHS"
     warm_start_from_lp: bool = True
@@ -926,7 +938,7 @@ class SelectionOptions:
         object.__setattr__(self, "threshold_margin", tm)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: identity equality
 class SelectionResult:
     """Result of :func:`select_segments` (and :func:`optimize_dwell_times_dv`).
 
@@ -1355,15 +1367,21 @@ def select_segments(
     HiGHS branch and bound with ``time_limit`` / ``mip_rel_gap``.  The
     reported ``bound`` is min(HiGHS dual bound, LP relaxation value).
 
-    Measured (2 cores, synthetic prostate-like phantom of
-    tests/test_selection.py::phantom_case, ``max_channels=12``, ~90 conflicts,
-    ``mip_rel_gap=1e-3``): 2000 target + 1500 OAR points x 300 dwells x 60
-    candidates (3560 binaries): optimal (gap 5e-4, V100 1.0, 6 channels) in
-    56 s; with a 30 s limit status "time_limit", incumbent V100 0.80.
-    Model build + reductions + cvxpy compile: ~0.6 s; the time is HiGHS's root
-    node (cuts and heuristics).  500 target + 500 OAR points x 150 dwells x
-    30 candidates: ~2 s.  Rule of thumb: keep target indicators <= ~2000 per
-    MILP (subsample) and give >= 60 s.
+    Measured (2 cores shared with other jobs, synthetic prostate-like phantom
+    of tests/test_selection.py::phantom_case, ``max_channels=12``, ~90
+    conflicts), 2000 target + 1500 OAR points x 300 dwells x 60 candidates
+    (3560 binaries); model reductions + cvxpy compile ~0.6 s, the rest is
+    HiGHS's root node (cuts, heuristics):
+
+    * default options: 30 s limit -> "time_limit", V100 0.92 (12 channels);
+      60 s and 120 s -> "time_limit", V100 1.00 with 3 channels, gap 1.5e-3
+      (the bound cannot prove the channel count; the incumbent is the same).
+    * ``epsilon_channel=1e-4, mip_rel_gap=1e-3``: "optimal" in 56 s, V100
+      1.00 with 6 channels.
+    * 500 target + 500 OAR points x 150 dwells x 30 candidates: ~2 s.
+
+    Rule of thumb: <= ~2000 target indicators per MILP (subsample), >= 60 s,
+    and read ``status``/``gap``: "time_limit" usually carries a good plan.
 
     Parameters
     ----------
@@ -1589,7 +1607,7 @@ def optimize_dwell_times_dv(
     """
     t_start = time.perf_counter()
     name = _check_solver(solver, mip=True)
-    items_t, n = _check_structures("targets", targets, kind="target")
+    _, n = _check_structures("targets", targets, kind="target")
     _, n = _check_structures("oars", oars, kind="oar", n_dwells=n)
     if n is None:
         raise InputError("targets and oars are both empty: nothing to plan")
@@ -1616,7 +1634,7 @@ def optimize_dwell_times_dv(
 # --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True, slots=True, eq=False)  # holds arrays: identity equality
 class SetCoverResult:
     """Result of :func:`select_segments_set_cover`.
 

@@ -370,7 +370,7 @@ CASES = [
     Case("milp-conflict", "milp", [tgt([[1.0, 0.0], [0.0, 1.0], [0.0, 1.0]], [1, 1, 1], 10.0)],
          [], [[0], [1]], dict(max_dwell_time_s=20.0, conflicts=[(0, 1)]),
          SelectionOptions(threshold_margin=0.0, mip_rel_gap=0.0),
-         expected=2 / 3 - 1e-4 - 1e-5 * 10.0 / 20.0),
+         expected=2 / 3 - 1e-3 - 1e-5 * 10.0 / 20.0),  # default epsilons
     # brute-forced selection MILPs
     *[random_milp_case(s) for s in range(3)],
     random_milp_case(3, conflicts=[(0, 1)], max_channels=2),

@@ -185,6 +185,20 @@ def test_all_zero_matrix_and_empty_list():
     assert r2.objective == 0.0
 
 
+@pytest.mark.parametrize("solver,formulation", LP_BACKENDS)
+def test_lp_time_limit_is_a_status(solver, formulation):
+    tgt, oar, _, _ = phantom_case(300, 100, 10, 5)
+    r = optimize_dwell_times([tgt, oar], solver=solver, formulation=formulation,
+                             time_limit_s=1e-4)
+    assert r.status in ("time_limit", "optimal")
+    if r.dwell_times_s is not None:  # the point at the limit is reported, t >= 0
+        assert np.all(r.dwell_times_s >= 0) and np.isfinite(r.objective)
+    full = optimize_dwell_times([tgt, oar], solver=solver, formulation=formulation)
+    assert full.status == "optimal"
+    if r.status == "time_limit" and r.dwell_times_s is not None:
+        assert r.objective >= full.objective - 1e-6
+
+
 def test_results_are_frozen_and_read_only():
     r = optimize_dwell_times([T([[0.5]], [1.0], 7.0)])
     assert isinstance(r, DwellTimeResult)
@@ -243,6 +257,11 @@ def test_structure_does_not_touch_caller_array_flags():
     (lambda: select_segments([T([[1.0, 1.0]], [1.0], 7.0)], [], [[0], [1.5]],
                              max_dwell_time_s=5.0), "segments[1]"),
     (lambda: select_segments_set_cover([[0, 1], [7]], 5), "voxel_sets[1]"),
+    (lambda: select_segments([T([[1.0, 1.0]], [1.0], 7.0)], [], [0, 1], max_dwell_time_s=5.0),
+     "segments[0]"),
+    (lambda: select_segments([T([[1.0, 1.0]], [1.0], 7.0)], [], [[0], [1]], max_dwell_time_s=5.0,
+                             fixed_segments=[3]), "fixed_segments"),
+    (lambda: SelectionOptions(target_weighting="max"), "target_weighting"),
 ])
 def test_bad_arguments_raise_valueerror_naming_them(make, needle):
     with pytest.raises(ValueError, match=needle.replace("[", r"\[").replace("]", r"\]")) as exc:
@@ -515,39 +534,55 @@ def test_set_cover_small_cases():
     assert r3.status == "infeasible" and "covered by no" in r3.message
 
 
+def phantom_case(m_t, m_o, n_seg, per, seed=0):
+    """Synthetic prostate-like case: target ball r = 2 cm (33.5 cm3), rectum-like slab
+    0.1-0.8 cm below it (11.2 cm3), n_seg straight candidate channels of `per` dwells
+    (0.5 cm step) through the target; 1/r^2 point source, 0.3 Gy/s at 1 cm."""
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(-1.6, 1.6, (n_seg, 3))
+    direc = np.c_[rng.normal(0, 0.3, n_seg), np.ones(n_seg), rng.normal(0, 0.3, n_seg)]
+    direc /= np.linalg.norm(direc, axis=1, keepdims=True)
+    steps = 0.5 * (np.arange(per) - (per - 1) / 2)
+    dw = (base[:, None, :] + steps[None, :, None] * direc[:, None, :]).reshape(-1, 3)
+    p = rng.normal(size=(m_t, 3))
+    pt = 2.0 * p / np.linalg.norm(p, axis=1, keepdims=True) * rng.random((m_t, 1)) ** (1 / 3)
+    po = np.c_[rng.uniform(-2, 2, m_o), rng.uniform(-2, 2, m_o), rng.uniform(-2.8, -2.1, m_o)]
+
+    def dose(q):
+        return 0.3 / np.maximum(((q[:, None, :] - dw[None]) ** 2).sum(-1), 0.01)
+
+    segs = [np.arange(s * per, (s + 1) * per) for s in range(n_seg)]
+    pairs = [(s * per + k, s * per + k + 1) for s in range(n_seg) for k in range(per - 1)]
+    return (T(dose(pt), np.full(m_t, 33.5 / m_t), 7.0), O(dose(po), np.full(m_o, 11.2 / m_o), 5.0),
+            segs, pairs)
+
+
 @pytest.mark.skipif(not os.environ.get("JOINTOPT_BENCH"), reason="set JOINTOPT_BENCH=1")
 def test_benchmark_realistic_sizes():  # pragma: no cover - opt-in timing run
-    """JOINTOPT_BENCH=1 pytest -s tests/test_selection.py -k benchmark"""
-    rng = np.random.default_rng(0)
-    n_seg, per = 60, 5
-    n = n_seg * per
-    dw = np.vstack([rng.uniform(-1.6, 1.6, 3) + 0.5 * (np.arange(per) - 2)[:, None]
-                    * np.array([0.0, 1.0, 0.0]) for _ in range(n_seg)])
-
-    def dose(p):
-        return 0.3 / np.maximum(((p[:, None] - dw[None]) ** 2).sum(-1), 0.01)
-
-    def ball(m):
-        p = rng.normal(size=(m, 3))
-        return 2.0 * p / np.linalg.norm(p, axis=1, keepdims=True) * rng.random((m, 1)) ** (1 / 3)
-
-    slab = lambda m: np.c_[rng.uniform(-2, 2, m), rng.uniform(-2, 2, m),  # noqa: E731
-                           rng.uniform(-2.8, -2.1, m)]
-    segs = [np.arange(s * per, (s + 1) * per) for s in range(n_seg)]
-    for m_t, m_o, nn in ((15000, 5000, 500), (4000, 1000, 300)):
-        dw_ = dw if nn == n else np.vstack([dw, rng.uniform(-1.6, 1.6, (nn - n, 3))])
-        dw, saved = dw_, dw
-        st = [T(dose(ball(m_t)), np.full(m_t, 33.5 / m_t), 7.0),
-              O(dose(slab(m_o)), np.full(m_o, 11.2 / m_o), 5.0)]
-        dw = saved
-        for solver in ("HIGHS",):
-            t0 = time.perf_counter()
-            r = optimize_dwell_times(st, solver=solver)
-            print(f"LP {m_t}+{m_o} x {nn} {solver}: {time.perf_counter() - t0:.1f} s {r.status}")
-    tgt = T(dose(ball(2000)), np.full(2000, 33.5 / 2000), 7.0)
-    oar = O(dose(slab(1500)), np.full(1500, 11.2 / 1500), 5.0)
-    t0 = time.perf_counter()
-    r = select_segments([tgt], [oar], segs, max_dwell_time_s=20.0, max_channels=12,
-                        options=SelectionOptions(time_limit_s=120.0, mip_rel_gap=1e-3))
-    print(f"MILP 2000+1500 x 300 x 60: {time.perf_counter() - t0:.1f} s {r.status} "
-          f"gap {r.gap:.2e} v100 {r.v100_fraction}")
+    """JOINTOPT_BENCH=1 pytest -s tests/test_selection.py -k benchmark  (prints timings)"""
+    runs = [(15000, 5000, 100, 5, "HIGHS"), (4000, 1000, 60, 5, "HIGHS"),
+            (4000, 1000, 60, 5, "CLARABEL")]
+    if os.environ.get("JOINTOPT_BENCH") == "milp":
+        runs = []
+    for m_t, m_o, n_seg, per, solver in runs:
+        tgt, oar, _, pairs = phantom_case(m_t, m_o, n_seg, per)
+        t0 = time.perf_counter()
+        r = optimize_dwell_times([tgt, oar], modulation_pairs=pairs, solver=solver)
+        dt = time.perf_counter() - t0
+        print(f"\nLP {m_t}+{m_o} points x {n_seg * per} dwells {solver}: {dt:.1f} s "
+              f"{r.status} objective {r.objective:.4f}")
+        assert r.status == "optimal"
+    tgt, oar, segs, _ = phantom_case(2000, 1500, 60, 5)
+    limits = os.environ.get("JOINTOPT_BENCH_LIMITS", "30,60")
+    for limit in (float(x) for x in limits.split(",")):
+        t0 = time.perf_counter()
+        r = select_segments([tgt], [oar], segs, max_dwell_time_s=20.0, max_channels=12,
+                            options=SelectionOptions(time_limit_s=limit))
+        dt = time.perf_counter() - t0
+        d = oar.dose_rate_gy_per_s @ r.dwell_times_s
+        print(f"MILP 2000+1500 points x 300 dwells x 60 candidates, limit {limit:.0f} s: "
+              f"{dt:.1f} s {r.status} objective {r.objective:.4f} bound {r.bound:.4f} "
+              f"gap {r.gap:.1e} n_sel {len(r.selected)} v100 {r.v100_fraction[0]:.4f} "
+              f"oar cc above {oar.point_volumes_cm3[d > 5.0].sum():.2f} "
+              f"binaries {r.n_binaries}")
+        assert oar.point_volumes_cm3[d > 5.0].sum() <= 2.0 + 1e-9
