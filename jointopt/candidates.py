@@ -305,3 +305,80 @@ def _dist_to_segment(points, a, b):
     ab = b - a
     s = np.clip((points - a) @ ab / (ab @ ab), 0, 1)
     return np.linalg.norm(points - (a + s[:, None] * ab), axis=1)
+
+
+def generate_superset(case, env, base: CandidateSet, *, max_candidates: int) -> tuple[DwellSegment, ...]:
+    """A superset of the seed's segments over the same marked voxels, for the selection MILP: from every
+    (sub-sampled) marked voxel, along the patch's principal direction and the 21-direction fan, the longest
+    valid run of covered voxels and its two halves (several positions, lengths and orientations per region).
+    Near-duplicates (both ends within ``diameter`` of a kept segment's ends) are dropped; the seed's own segments
+    come first, then by covered-voxel count. Ids are 0..k-1 in that order; every segment has a channel exit
+    (:func:`has_exit`) at its proximal end.
+    """
+    from .planning import ChannelObstacles
+
+    ch = case.channel
+    opts = case.planner
+    w = ch.diameter_mm
+    step = case.dwell.step_mm
+    reps = np.asarray(base.voxel_points_mm)
+    if len(reps) == 0:
+        return ()
+    checker = env.checker(ChannelObstacles(), opts.check_spacing_mm)
+    tol = opts.cover_tolerance_mm or w
+    min_len = TIP_TO_FIRST_DWELL_MM + (opts.min_dwells_per_segment - 1) * step
+    fan = _direction_fan()
+    tree = cKDTree(reps)
+    all_idx = np.arange(len(reps))
+    entry_c = case.entry.center_mm
+    proposals: list[tuple[int, np.ndarray, np.ndarray]] = []
+    for s in base.segments:
+        proposals.append((10**6, np.asarray(s.start_mm), np.asarray(s.tip_mm)))
+    seeds = all_idx[:: max(1, len(all_idx) // 80)]
+    for si in seeds:
+        nb = tree.query_ball_point(reps[si], r=4 * w)
+        pts = reps[nb] - reps[nb].mean(axis=0)
+        dirs = [np.linalg.svd(pts, full_matrices=False)[2][0]] if len(nb) >= 3 else []
+        for d in [*dirs, *fan]:
+            run = _run_along(reps, all_idx, si, d, tol, w, opts.max_segment_length_mm)
+            if run is None or len(run[0]) < 2:
+                continue
+            members = run[0]
+            variants = [members]
+            if len(members) >= 6:
+                half = len(members) // 2
+                variants += [members[:half + 1], members[half:]]
+            for mem in variants:
+                seg = _fit_segment(reps[mem], d, min_len, opts.max_segment_length_mm)
+                seg = _validated(seg, checker, [], ch.separation_mm, min_len)
+                if seg is None:
+                    continue
+                a, b = seg
+                count = int((_dist_to_segment(reps, a, b) <= tol).sum())
+                proposals.append((count, a, b))
+    proposals.sort(key=lambda p: -p[0])
+    kept: list[DwellSegment] = []
+    for count, a, b in proposals:
+        if np.linalg.norm(b - entry_c) < np.linalg.norm(a - entry_c):
+            a, b = b, a
+        if not has_exit(a, normalize(a - b), checker, ch.min_bend_radius_mm):
+            if not has_exit(b, normalize(b - a), checker, ch.min_bend_radius_mm):
+                continue
+            a, b = b, a
+        dup = False
+        for k in kept:
+            if ((np.linalg.norm(k.start_mm - a) < w and np.linalg.norm(k.tip_mm - b) < w)
+                    or (np.linalg.norm(k.start_mm - b) < w and np.linalg.norm(k.tip_mm - a) < w)):
+                dup = True
+                break
+        if dup:
+            continue
+        pos = dwell_positions_on_segment(a, b, step)
+        if len(pos) < opts.min_dwells_per_segment:
+            continue
+        covered = np.nonzero(_dist_to_segment(reps, a, b) <= tol)[0]
+        kept.append(DwellSegment(len(kept), frozen(a), frozen(b), frozen(normalize(b - a)), pos,
+                                 frozen(covered, dtype=int)))
+        if len(kept) >= max_candidates:
+            break
+    return tuple(kept)

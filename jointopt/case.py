@@ -153,6 +153,20 @@ class DoseSpec(_Block):
         return v
 
 
+class SelectionSpec(_Block):
+    """Joint dose-and-channel optimization (``--method optimized``)."""
+
+    max_candidates: Annotated[int, Field(gt=0)] = 120  # superset of dwell segments offered to the MILP
+    max_channels: Annotated[int, Field(gt=0)] = 16  # channel budget
+    max_points: Annotated[int, Field(gt=0)] = 400  # dose points per structure in the MILP (subsampled)
+    time_limit_s: PosFloat = 30.0  # per MILP solve
+    mip_gap: Annotated[float, Field(ge=0, lt=1)] = 1e-3
+    max_iterations: Annotated[int, Field(gt=0)] = 4  # joint loop: MILP -> channels -> no-good cuts
+    precheck_iterations: Annotated[int, Field(gt=0)] = 400  # quick obstacle-free RRT: reachable at all?
+    refine: bool = True  # CasADi refinement of the channels
+    v150_max_percent: Annotated[float, Field(gt=0, le=100)] | None = None  # optional hot-spot cap in the MILP
+
+
 class BaselinesSpec(_Block):
     ring: RingSpec = RingSpec()
     linear: LinearSpec = LinearSpec()
@@ -170,6 +184,7 @@ class CaseSpec(_Block):
     planner: PlannerSpec = PlannerSpec()
     baselines: BaselinesSpec = BaselinesSpec()
     dose: DoseSpec = DoseSpec()
+    selection: SelectionSpec = SelectionSpec()
 
     @field_validator("name")
     @classmethod

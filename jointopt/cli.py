@@ -26,7 +26,7 @@ def _fail(msg: str, code: int = 2):
 
 @app.command()
 def solve(case_file: Path = typer.Argument(..., help="case YAML"),
-          method: str = typer.Option("rrt", help="ring, linear or rrt"),
+          method: str = typer.Option("rrt", help="ring, linear, rrt or optimized"),
           out: Optional[Path] = typer.Option(None, help="output directory (default out/<case>/<method>)"),
           seed: Optional[int] = typer.Option(None, help="override planner.seed"),
           dose: bool = typer.Option(True, help="optimize dwell times and evaluate TG-43 dose")):

@@ -19,10 +19,11 @@ from .export import PLAN_SCHEMA, build_printable, channel_dict, segment_dict, su
 from .planning import build_environment
 from .planning.layout import plan_layout
 from .baselines import plan_linear, plan_ring
+from .joint import plan_optimized
 
-METHODS = ("ring", "linear", "rrt")
+METHODS = ("ring", "linear", "rrt", "optimized")
 #: methods whose channels are printed into the implant (and so must pass verification)
-PRINTED = ("linear", "rrt")
+PRINTED = ("linear", "rrt", "optimized")
 
 #: target grid for the coverage metric (mm)
 COVERAGE_GRID_MM = 1.0
@@ -61,11 +62,20 @@ def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None, dose:
             layout = plan_layout(case, env, cands.segments, seed=seed, method=method,
                                  reserve_segments=case.planner.reserve_segments,
                                  progress=(lambda k, r: progress("segment", k, len(cands.segments), r)) if progress else None)
+        elif method == "optimized":
+            layout, sel_record = plan_optimized(case, env, cands, seed=seed)
         elif method == "linear":
             layout = plan_linear(case, env, cands)
         else:
             layout = plan_ring(case, env)
+    refine_record = None
+    if method == "optimized" and case.spec.selection.refine and layout.channels:
+        with timer.stage("refine"):
+            layout, refine_record = _refine(case, env, layout)
     plan = _plan_dict(case, method, layout, cands, env, timer)
+    if method == "optimized":
+        plan["selection"] = sel_record
+        plan["refinement"] = refine_record
     carved = lumens = None
     if method in PRINTED:
         with timer.stage("verify"):
@@ -103,6 +113,23 @@ def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None, dose:
                              "channels_mesh": "channels.stl" if "channels.stl" in files else None}
         written = write_outputs(out_dir, plan, files, summary_markdown(plan))
     return plan, written
+
+
+def _refine(case: Case, env, layout):
+    """CasADi refinement of every channel (joint, sequential fallback); unverified ones keep the RRT path."""
+    from dataclasses import replace
+
+    from .refine import refine_channels
+
+    segs = {s.id: s for s in layout.segments}
+    chans = list(layout.channels)
+    results, stats = refine_channels(case, env, chans, [segs.get(c.segment_id) for c in chans], joint=True)
+    new = [r.channel for r in results]
+    record = dict(stats)
+    record["channels"] = [{"id": int(c.id), "status": r.status, "reason": r.reason, "iterations": int(r.iterations),
+                           "replaced_by_rrt": bool(r.replaced_by_rrt), "initial_length_mm": float(r.initial_length_mm),
+                           "final_length_mm": float(r.final_length_mm)} for c, r in zip(chans, results)]
+    return replace(layout, channels=tuple(new)), record
 
 
 def _coverage(case: Case, channels) -> tuple[dict, dict]:
