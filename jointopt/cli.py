@@ -99,7 +99,7 @@ def _print_plan(plan: dict) -> None:
 
 @app.command()
 def compare(case_file: Path = typer.Argument(..., help="case YAML"),
-            methods: str = typer.Option("ring,linear,rrt", help="comma-separated methods"),
+            methods: str = typer.Option("ring,linear,rrt", help="comma-separated subset of ring, linear, rrt, optimized"),
             out: Path = typer.Option(Path("out"), help="output root: plans in OUT/<case>/<method>/, the "
                                                        "comparison in OUT/<case>/compare/"),
             seed: Optional[int] = typer.Option(None, help="override planner.seed")):
@@ -127,8 +127,15 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
     for r in res["table_rows"]:
         t.add_row(*r)
     console.print(t)
-    from .compare import dose_table
+    from .compare import dose_table, layout_table
 
+    lh, lb = layout_table(res["plans"])
+    t3 = Table(title="layouts")
+    for h in lh:
+        t3.add_column(h, justify="right")
+    for r in lb:
+        t3.add_row(*r)
+    console.print(t3)
     dt = dose_table(case, res["plans"])
     if dt:
         t2 = Table(title="dose (TG-43)")

@@ -15,7 +15,6 @@ from .evaluate import COVERAGE_NS, coverage_curve, grid_points_in_mesh
 from .pipeline import COVERAGE_GRID_MM, solve
 from .plots import plot_coverage, plot_dvh, plot_layout
 
-DEFAULT_METHODS = ("ring", "linear", "rrt")
 CURVE_NS = (1, 12)
 
 
@@ -78,6 +77,38 @@ def coverage_table(case, plans: dict) -> tuple[list[list[str]], list[str]]:
     return rows, header
 
 
+def layout_table(plans: dict) -> tuple[list[str], list[list[str]]]:
+    """Per method: channels, reached segments, dwell positions, total channel length, smallest bend radius and
+    clearance, wall time in total and per stage."""
+    methods = list(plans)
+    h = ["quantity", *methods]
+
+    def agg(m, key, fn):
+        vals = [c[key] for c in plans[m]["channels"] if c.get(key) is not None]
+        return fn(vals) if vals else None
+
+    body = [["channels", *[str(len(plans[m]["channels"])) for m in methods]],
+            ["reached segments", *[f"{plans[m]['stats']['reached']}/{plans[m]['stats']['segments']}"
+                                   if plans[m]["stats"]["segments"] else "n/a" for m in methods]],
+            ["dwell positions", *[str(plans[m]["stats"]["dwell_positions"]) for m in methods]],
+            ["total channel length (mm)", *[_fmt(agg(m, "length_mm", sum), 1) for m in methods]],
+            ["smallest bend radius (mm)", *[_fmt(agg(m, "min_bend_radius_mm", min), 2) for m in methods]],
+            ["smallest clearance (mm)", *[_fmt(agg(m, "min_clearance_mm", min), 3) for m in methods]],
+            ["wall time (s)", *[f"{sum(plans[m]['timings_s'].values()):.1f}" for m in methods]]]
+    stages = []
+    for m in methods:
+        for k in plans[m]["timings_s"]:
+            if k not in stages:
+                stages.append(k)
+    for k in stages:
+        body.append([f"  {k} (s)", *[_fmt(plans[m]["timings_s"].get(k), 2) for m in methods]])
+    return h, body
+
+
+def _fmt(v, nd):
+    return "—" if v is None else f"{v:.{nd}f}"
+
+
 def _markdown(case, plans, rows, header) -> str:
     out = [f"# {case.name}: minimum coverage radius delta (mm) for Q(n, delta) = 100 %", "",
            "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -85,6 +116,9 @@ def _markdown(case, plans, rows, header) -> str:
     pts = next(iter(plans.values()))["coverage_points"]
     out += ["", f"Target points: {', '.join(f'{k} {v}' for k, v in pts['points'].items())} "
                 f"(grid {pts['grid_mm']} mm). N/A: fewer dwell positions than n."]
+    h, body = layout_table(plans)
+    out += ["", "## Layouts", "", "| " + " | ".join(h) + " |", "|" + "---|" * len(h)]
+    out += ["| " + " | ".join(r) + " |" for r in body]
     dose_rows = dose_table(case, plans)
     if dose_rows:
         h, body = dose_rows
