@@ -24,6 +24,19 @@ def _fail(msg: str, code: int = 2):
     raise typer.Exit(code)
 
 
+def _load(case_file: Path, seed: int | None):
+    """The validated case (with the seed override), or exit 2 with the one-line reason."""
+    from .case import load_case
+
+    if seed is not None and seed < 0:
+        _fail(f"--seed: expected a non-negative integer, got {seed}")
+    try:
+        case = load_case(case_file)
+    except CaseError as exc:
+        _fail(str(exc))
+    return case if seed is None else case.with_seed(seed)
+
+
 @app.command()
 def solve(case_file: Path = typer.Argument(..., help="case YAML"),
           method: str = typer.Option("rrt", help="ring, linear, rrt or optimized"),
@@ -31,19 +44,11 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
           seed: Optional[int] = typer.Option(None, help="override planner.seed"),
           dose: bool = typer.Option(True, help="optimize dwell times and evaluate TG-43 dose")):
     """Plan channels for a case and write plan.json, implant.stl, channels.stl and summary.md."""
-    from .case import load_case
     from .pipeline import METHODS, solve as run
 
     if method not in METHODS:
         _fail(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
-    if seed is not None and seed < 0:
-        _fail(f"--seed: expected a non-negative integer, got {seed}")
-    try:
-        case = load_case(case_file)
-    except CaseError as exc:
-        _fail(str(exc))
-    if seed is not None:
-        case = case.with_seed(seed)
+    case = _load(case_file, seed)
     out_dir = out if out is not None else Path("out") / case.name / method
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=False) as bar:
@@ -104,7 +109,6 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
                                                        "comparison in OUT/<case>/compare/"),
             seed: Optional[int] = typer.Option(None, help="override planner.seed")):
     """Run several methods on one case; write the seed's Table I, coverage curves and layout pictures."""
-    from .case import load_case
     from .compare import run_compare
     from .pipeline import METHODS
 
@@ -112,12 +116,7 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
     bad = [m for m in names if m not in METHODS]
     if not names or bad:
         _fail(f"--methods: expected a comma-separated subset of {', '.join(METHODS)}, got {methods!r}")
-    try:
-        case = load_case(case_file)
-    except CaseError as exc:
-        _fail(str(exc))
-    if seed is not None:
-        case = case.with_seed(seed)
+    case = _load(case_file, seed)
     with console.status("comparing") as st:
         res = run_compare(case, names, out,
                           progress=lambda m, p: st.update(f"{m} done ({sum(p['timings_s'].values()):.1f} s)"))
