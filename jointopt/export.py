@@ -99,6 +99,19 @@ def summary_markdown(plan: dict) -> str:
               f"- total wall time: {sum(plan['timings_s'].values()):.2f} s", ""]
     for n in plan.get("notes", []):
         lines.append(f"- {n}")
+    sel = plan.get("selection")
+    if sel:
+        lines.append(f"- selection: {sel.get('reachable')} of {sel.get('candidates')} candidate segments reachable; "
+                     f"MILP {sel.get('status')} (objective {sel.get('objective')}, bound {sel.get('bound')}, "
+                     f"gap {sel.get('gap')}), {len(sel.get('iterations', []))} iteration(s)")
+        for it in sel.get("iterations", []):
+            lines.append(f"  - iteration {it['iteration']}: {it['status']}, selected {len(it['selected'])}, "
+                         f"reached {it.get('reached')}, no-good cuts {it.get('no_good_cuts')}")
+    ref = plan.get("refinement")
+    if ref:
+        n_rep = sum(c["replaced_by_rrt"] for c in ref.get("channels", []))
+        lines.append(f"- refinement: mode {ref.get('mode')}, {len(ref.get('channels', [])) - n_rep} channel(s) refined, "
+                     f"{n_rep} kept their RRT path")
     if plan.get("printable"):
         p = plan["printable"]
         lines += [f"- printable implant: watertight = {p['watertight']}, lumens open = "
