@@ -48,3 +48,15 @@ def test_optimized_small_case_is_verified_and_logged(small_case, tmp_path):
     assert plan["stats"]["reached"] >= 1
     assert plan["dose"]["optimizer"]["status"] in ("optimal", "optimal_inaccurate", "time_limit")
     assert all(c["dwell_times_s"] is not None for c in plan["channels"])
+
+
+@pytest.mark.slow
+def test_optimized_with_refinement_is_verified(small_case, tmp_path):
+    spec = small_case.spec.model_copy(update={"selection": small_case.spec.selection.model_copy(update={"refine": True})})
+    case = small_case.__class__(small_case.name, small_case.description, small_case.path, spec, small_case.implant,
+                                small_case.voids, small_case.entry, small_case.targets, small_case.oars)
+    plan, _ = solve(case, method="optimized", out_dir=None, dose=False)
+    assert plan["verification"]["passed"], plan["verification"]["violations"]
+    ref = plan["refinement"]
+    assert ref["mode"] in ("joint", "sequential") and len(ref["channels"]) == len(plan["channels"])
+    assert "refine" in plan["timings_s"]
