@@ -74,39 +74,21 @@ def plot_layout(case, channels: list[dict], path: Path, *, title: str = "", segm
     return Path(path)
 
 
-def plot_coverage(curves: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]], path: Path, *, title: str) -> Path:
-    """Q (%) against delta (mm): ``curves[method][n] = (deltas_mm, q_percent)``; one panel per n."""
-    ns = sorted({n for per in curves.values() for n in per})
-    fig, axes = plt.subplots(1, len(ns), figsize=(5.2 * len(ns), 4.0), squeeze=False)
-    for ax, n in zip(axes[0], ns):
+def _panels(curves: dict, keys, path: Path, *, title: str, xlabel: str, ylabel, panel_title=None,
+            size=(5.2, 4.0), ylim=None) -> Path:
+    """One panel per key; in each, one line per method: ``curves[method][key] = (x, y)``."""
+    fig, axes = plt.subplots(1, len(keys), figsize=(size[0] * len(keys), size[1]), squeeze=False)
+    for ax, key in zip(axes[0], keys):
         for i, (method, per) in enumerate(curves.items()):
-            if n in per:
-                d, q = per[n]
-                ax.plot(d, q, label=method, color=_COLORS[i % len(_COLORS)])
-        ax.set_xlabel("coverage radius delta (mm)")
-        ax.set_ylabel(f"Q(n={n}, delta) (%)")
-        ax.set_ylim(0, 101)
-        ax.grid(alpha=0.3)
-        ax.legend()
-    fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return Path(path)
-
-
-def plot_dvh(dvhs: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], path: Path, *, title: str) -> Path:
-    """Cumulative DVHs: ``dvhs[method][structure] = (dose_gy, volume_percent)``; one panel per structure."""
-    structures = sorted({s for per in dvhs.values() for s in per})
-    fig, axes = plt.subplots(1, len(structures), figsize=(4.6 * len(structures), 3.8), squeeze=False)
-    for ax, s in zip(axes[0], structures):
-        for i, (method, per) in enumerate(dvhs.items()):
-            if s in per:
-                d, v = per[s]
-                ax.plot(d, v, label=method, color=_COLORS[i % len(_COLORS)])
-        ax.set_title(s)
-        ax.set_xlabel("dose (Gy)")
-        ax.set_ylabel("volume (%)")
+            if key in per:
+                x, y = per[key]
+                ax.plot(x, y, label=method, color=_COLORS[i % len(_COLORS)])
+        if panel_title:
+            ax.set_title(panel_title(key))
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(ylabel(key))
+        if ylim:
+            ax.set_ylim(*ylim)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(title)
@@ -114,3 +96,17 @@ def plot_dvh(dvhs: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], path: Pa
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return Path(path)
+
+
+def plot_coverage(curves: dict[str, dict[int, tuple[np.ndarray, np.ndarray]]], path: Path, *, title: str) -> Path:
+    """Q (%) against delta (mm): ``curves[method][n] = (deltas_mm, q_percent)``; one panel per n."""
+    ns = sorted({n for per in curves.values() for n in per})
+    return _panels(curves, ns, path, title=title, xlabel="coverage radius delta (mm)",
+                   ylabel=lambda n: f"Q(n={n}, delta) (%)", ylim=(0, 101))
+
+
+def plot_dvh(dvhs: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]], path: Path, *, title: str) -> Path:
+    """Cumulative DVHs: ``dvhs[method][structure] = (dose_gy, volume_percent)``; one panel per structure."""
+    structures = sorted({s for per in dvhs.values() for s in per})
+    return _panels(dvhs, structures, path, title=title, xlabel="dose (Gy)", ylabel=lambda s: "volume (%)",
+                   panel_title=lambda s: s, size=(4.6, 3.8))
