@@ -81,7 +81,7 @@ class PlannerSpec(_Block):
     # arc-RRT (seed Section IV)
     step_mm: PosFloat = 6.0  # Delta: longest arc added per extension
     max_iterations: Annotated[int, Field(gt=0)] = 4000  # per channel (and per orientation tried)
-    time_limit_s: PosFloat = 3.0  # per channel
+    time_limit_s: PosFloat = 15.0  # per channel: a safety net; the iteration limit is the (deterministic) budget
     entry_sample_probability: Annotated[float, Field(ge=0, le=1)] = 0.15  # bias 1: sample E more often
     entry_connect_attempts: Annotated[int, Field(ge=1)] = 4  # bias 2: tries to connect each new node to E
     check_spacing_mm: PosFloat = 0.25  # clearance checked along arcs at this spacing

@@ -316,6 +316,7 @@ class _Block:
     j_fn: object  # numeric x -> J
     order: np.ndarray  # (K,) check-point columns in arc order (entry -> end node)
     mu: np.ndarray  # (K,) separation margin of each check point (mm)
+    hess_info: dict  # what _hess_lag needs: the objective and clearance parts without the interpolant
 
 
 class _Grid:
@@ -329,6 +330,13 @@ class _Grid:
         self.env, self.o = env, options
         self._box(np.vstack(points))
         self.clr = self._interpolant()
+        ca = self.ca
+        xm = ca.MX.sym("x", 3)
+        fv = self.clr(xm)
+        # value, gradient and Hessian of the interpolant at one point (for the hand-assembled Lagrangian
+        # Hessian: second derivatives of a mapped interpolant through CasADi's AD cost one map call per colour)
+        self.gh = ca.Function("clearance_gh", [xm], [fv, ca.gradient(fv, xm), ca.vec(ca.hessian(fv, xm)[0])],
+                              {"never_inline": True})
         self.margin_mm = self._grid_margin()
 
     def _box(self, pts):
@@ -514,16 +522,24 @@ class _Program:
         # clearance: the interpolant at the moving check points; the fixed end node takes the planner's own
         # (trilinear) value, which the RRT checked, so the interpolants' difference cannot make it infeasible
         f = ca.horzcat(self.clr.map(K - 1)(Q[:, :K - 1]), ca.DM(float(self.env.field(start[None])[0])))
-        add(f - ca.sqrt(self.R_clear ** 2 + s2 / 4.0) - sag, 0.0, np.inf)
+        clr_rest = -ca.sqrt(self.R_clear ** 2 + s2 / 4.0) - sag  # the part of the constraint without f
+        n_before = int(sum(len(v) for v in lbg))
+        add(f + clr_rest, 0.0, np.inf)
         J = ca.sum2(H) + o.bend_weight_mm2 * ca.sum2(k2 * H)
         if n > 1 and o.length_regularization_per_mm > 0:
             J = J + o.length_regularization_per_mm * ca.sumsqr(H[1:] - H[:-1])
+        J_rest = J
+        ds0 = np.concatenate([np.tile(init.H / m, m), [0.0]])  # the initial sub-intervals (constants)
         if o.clearance_weight > 0:
-            ds0 = np.concatenate([np.tile(init.H / m, m), [0.0]])  # the initial sub-intervals (constants)
             a = f - self.R_clear
             cap, eps = o.clearance_cap_mm, o.clearance_smooth_mm
             smin = 0.5 * (a + cap - ca.sqrt((a - cap) ** 2 + eps ** 2))
             J = J - o.clearance_weight * ca.mtimes(smin, ca.DM(ds0))
+        # x index of the first coordinate of each moving check point (nodes in P, interior points in Z)
+        cols = np.arange(K - 1)
+        var0 = np.where(cols < n, 3 * cols, 10 * n + 3 * (cols - n))
+        hess_info = {"J_rest": J_rest, "clr_rest": clr_rest, "clr_g0": n_before, "K": K, "var0": var0,
+                     "ds0": ds0}
         q_fn = ca.Function(f"q{b}", [x], [Q, s2, hm2])
         j_fn = ca.Function(f"j{b}", [x], [J])
         # arc order of the check points, and the separation margin of each (none on the last piece, next to the
@@ -532,7 +548,7 @@ class _Program:
         mu = np.full(K, o.separation_margin_mm)
         mu[order[(n - 1) * m:]] = 0.0
         return _Block(channel, seg, init, n, m, x, x0, lbx, ubx, Q, s2, hm2, g, lbg, ubg, J, q_fn, j_fn,
-                      order, mu)
+                      order, mu, hess_info)
 
     # -- separation ------------------------------------------------------------------------------------
     def _numeric(self, xs):
@@ -651,6 +667,52 @@ class _Program:
             out.append(ca.vec(ca.sum1(d * d) - ((base + (sa + sb) * kq) ** 2 + sa / 4 + sb / 4)))
         return out
 
+    def _hess_lag(self, x, g_other):
+        """The Lagrangian's Hessian, assembled: CasADi's AD for everything but the interpolant, whose second
+        derivatives enter as one 3 x 3 block per check point (from one mapped value/gradient/Hessian call).
+        ``g_other`` : the constraints after the blocks' own ones (trust regions, separation)."""
+        ca, o = self.ca, self.o
+        n_own = sum(int(sum(len(v) for v in blk.lbg)) for blk in self.blocks)
+        n_g = n_own + int(sum(e.shape[0] for e in g_other))
+        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", n_g)
+        L = 0
+        rows, cols, vals = [], [], []
+        g0, x0 = 0, 0
+        cap, eps, w = o.clearance_cap_mm, o.clearance_smooth_mm, o.clearance_weight
+        for blk in self.blocks:
+            hi = blk.hess_info
+            K, nb_g = hi["K"], int(sum(len(v) for v in blk.lbg))
+            c0 = g0 + hi["clr_g0"]
+            g_blk = ca.vertcat(*blk.g)
+            # every own constraint but the clearance, whose interpolant part is added by hand below
+            idx = [i for i in range(nb_g) if not c0 - g0 <= i < c0 - g0 + K]
+            L = L + lam_f * hi["J_rest"] + ca.dot(lam_g[[g0 + i for i in idx]], g_blk[idx])
+            lam_c = lam_g[c0:c0 + K]
+            L = L + ca.dot(lam_c, ca.vec(hi["clr_rest"]))
+            F, G, Hs = self.grid.gh.map(K - 1)(blk.Q[:, :K - 1])
+            a = F - self.R_clear
+            r = ca.sqrt((a - cap) ** 2 + eps ** 2)
+            d1 = 0.5 * (1 - (a - cap) / r)  # smin'
+            d2 = -0.5 * eps ** 2 / r ** 3  # smin''
+            wk = w * ca.DM(hi["ds0"][:K - 1]).T
+            c = lam_c[:K - 1].T - lam_f * wk * d1
+            e = -lam_f * wk * d2
+            for k in range(K - 1):
+                v0 = x0 + int(hi["var0"][k])
+                for i in range(3):
+                    for j in range(i, 3):
+                        rows.append(v0 + i), cols.append(v0 + j)
+                        vals.append(c[k] * Hs[3 * j + i, k] + e[k] * G[i, k] * G[j, k])
+            g0 += nb_g
+            x0 += blk.x.shape[0]
+        if g_other:
+            L = L + ca.dot(lam_g[g0:], ca.vertcat(*g_other))
+        H = ca.triu(ca.hessian(L, x)[0])
+        nx = x.shape[0]
+        H = H + ca.SX.triplet(rows, cols, ca.vertcat(*vals), nx, nx)
+        return ca.Function("hess_lag", [x, ca.SX(0, 1), lam_f, lam_g], [H],
+                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+
     # -- solve -----------------------------------------------------------------------------------------
     def solve(self, deadline: float):
         """Solve in trust-region rounds: every node stays within its trust radius of the round's start, so the
@@ -708,6 +770,7 @@ class _Program:
             ip.update(self.extra_ipopt)
             try:
                 solver = ca.nlpsol("refine", "ipopt", nlp, {"print_time": False, "error_on_fail": False,
+                                                            "hess_lag": self._hess_lag(x, [*g_tr, *g_pairs]),
                                                             "ipopt": ip})
                 sol = solver(**args)
             except RuntimeError as exc:
