@@ -20,7 +20,7 @@ err_console = Console(stderr=True)
 
 
 def _fail(msg: str, code: int = 2):
-    err_console.print(f"error: {msg}", markup=False, highlight=False)
+    err_console.print(f"error: {msg}", markup=False, highlight=False, soft_wrap=True)
     raise typer.Exit(code)
 
 
@@ -78,7 +78,7 @@ def _print_plan(plan: dict) -> None:
                   "-" if c["min_clearance_mm"] is None else f"{c['min_clearance_mm']:.2f}", str(len(c["dwell_positions_mm"])))
     console.print(t)
     for u in plan["unreached"]:
-        console.print(f"unreached segment {u['segment']}: {u['reason']}", markup=False)
+        console.print(f"unreached segment {u['segment']}: {u['reason']}", markup=False, soft_wrap=True)
     for n in plan.get("notes", []):
         console.print(n, markup=False)
     d = plan.get("dose")
@@ -186,7 +186,7 @@ def main() -> None:  # console script entry point
     try:
         app()
     except CaseError as exc:  # safety net: bad input never shows a traceback
-        err_console.print(f"error: {exc}", markup=False)
+        err_console.print(f"error: {exc}", markup=False, soft_wrap=True)
         sys.exit(2)
 
 

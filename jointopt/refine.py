@@ -126,10 +126,19 @@ class RefineOptions:
     #: deviating at most this much from the axis (the deviation is added to the requirement)
     fixed_chord_mm: float = 3.0
     fixed_chord_sag_mm: float = 0.005
-    #: node positions stay within this distance (per coordinate) of each round's start (mm) ...
-    trust_region_mm: float = 4.0
-    #: ... for at most this many rounds (a round whose solution touches the trust region starts another)
-    max_rounds: int = 4
+    #: node positions stay within this distance of each round's start (mm; nodes far from the other channels
+    #: get more) ...
+    trust_region_mm: float = 2.5
+    #: ... separation pairs are the check points and chords within the largest requirement + this (mm) at
+    #: the round's start (with 2 trust_region_mm < requirement + reach no check point can pass another
+    #: channel unseen) ...
+    pair_reach_mm: float = 2.0
+    #: ... for at most this many rounds (a round whose solution touches a trust radius, or violates a pair
+    #: left out, starts another, warm-started)
+    max_rounds: int = 8
+    #: MUMPS fill-reducing ordering (IPOPT's mumps_pivot_order; 5 = METIS was 2x faster than the default on
+    #: the joint program)
+    mumps_pivot_order: int = 5
     #: positions stay in the clearance grid restricted to the channels' box + this padding (mm)
     box_padding_mm: float = 15.0
     #: clearance interpolant: "cubic" (C2 B-spline of the grid values, margin measured) or "linear"
@@ -563,15 +572,15 @@ class _Program:
         return float(np.sqrt((self.D_sep + self.o.separation_margin_mm + 2 * sag
                               + self.Fsag.max(initial=0.0)) ** 2 + s2 / 2))
 
-    def pairs_at(self, xs):
-        """Trust regions and the separation pairs that can become active within them, around ``xs``.
+    def pairs_at(self, xs, extra: float):
+        """Trust regions and the separation pairs near ``xs``.
 
         Each node gets the trust radius ``max(trust_region_mm, (d - R - 2 b) / 2)`` with ``d`` a lower bound on
         the distance of its pieces' check points to the other channels, ``R`` the largest separation
-        requirement and ``b`` the largest change of an arc's bulge: nodes far from everything may move far. A
-        check point (trust ``t_a``) and a fixed chord or a check point of another channel (trust ``t_b``)
-        form a pair when they are within ``R + 2 b + t_a + t_b``; pairs further apart cannot become active
-        in this round. Returns (fixed pairs, moving pairs, per-block node trust radii (n,))."""
+        requirement and ``b`` the largest change of an arc's bulge: nodes far from everything may move far,
+        without meeting anything. A check point and a fixed chord (a check point of another channel) form a
+        pair when they are within ``R + b + extra`` (``R + 2 b + extra``). Returns (fixed pairs, moving
+        pairs, per-block node trust radii (n,))."""
         qs, _, _ = self._numeric(xs)
         o = self.o
         R = self._req_bound()
@@ -612,7 +621,7 @@ class _Program:
         if len(self.F0):
             tree = cKDTree(fmid)
             for a, q in enumerate(qs):
-                lim = R + b2 + ptrust[a][:-1]  # (the end node is fixed)
+                lim = np.full(len(q) - 1, R + b2 / 2 + extra)  # (the end node is fixed)
                 cand = tree.query_ball_point(q[:-1], lim + fhalf.max())
                 kk = np.repeat(np.arange(len(cand)), [len(c) for c in cand])
                 ff = np.fromiter((f for c in cand for f in c), dtype=int, count=len(kk))
@@ -624,17 +633,33 @@ class _Program:
                 fixed += [(a, int(k), int(f)) for k, f in zip(kk[keep][order], ff[keep][order])]
         for a in range(nb):
             for bb in range(a + 1, nb):
-                lim_a = R + b2 + ptrust[a]
-                cand = trees[bb].query_ball_point(qs[a], lim_a + ptrust[bb].max())
+                lim_a = np.full(len(qs[a]), R + b2 + extra)
+                cand = trees[bb].query_ball_point(qs[a], lim_a[0])
                 last_a, last_b = len(qs[a]) - 1, len(qs[bb]) - 1
                 for k, cs in enumerate(cand):
                     if not cs:
                         continue
                     cs = np.asarray(sorted(cs))
                     d = np.linalg.norm(qs[bb][cs] - qs[a][k], axis=1)
-                    cs = cs[d <= lim_a[k] + ptrust[bb][cs]]
+                    cs = cs[d <= lim_a[k]]
                     moving += [(a, k, bb, int(t)) for t in cs if not (k == last_a and t == last_b)]
         return fixed, moving, trusts
+
+    def pair_values(self, xs, fixed, moving) -> np.ndarray:
+        """The separation constraints ``fixed`` + ``moving`` evaluated at ``xs`` (>= 0: satisfied)."""
+        qs, s2, _ = self._numeric(xs)
+        kq = self.kmax / 8
+        out_sag = _OUT_CHORD_MM ** 2 * kq
+        out = []
+        for a, k, f in fixed:
+            d = _point_segment_distance(qs[a][k][None], self.F0[f][None], self.F1[f][None])[0]
+            base = self.D_sep + self.blocks[a].mu[k] + out_sag + self.Fsag[f]
+            out.append(d * d - ((base + s2[a][k] * kq) ** 2 + s2[a][k] / 4))
+        for a, k, b, t in moving:
+            d2 = float(np.sum((qs[a][k] - qs[b][t]) ** 2))
+            base = self.D_sep + min(self.blocks[a].mu[k], self.blocks[b].mu[t]) + 2 * out_sag
+            out.append(d2 - ((base + (s2[a][k] + s2[b][t]) * kq) ** 2 + s2[a][k] / 4 + s2[b][t] / 4))
+        return np.asarray(out)
 
     def _pair_constraints(self, fixed, moving):
         """Separation constraints (SX, vectorised) with a check point ``a`` (sub-interval ``s_a``, sagitta
@@ -734,12 +759,14 @@ class _Program:
         ubx = np.concatenate([b.ubx for b in self.blocks])
         n_own = len(lbg_own)
         warm = None  # (lam_x, lam_g of the own constraints, {pair: lam_g}) of the previous round
+        fixed, moving = [], []  # separation pairs, kept from round to round
         for rnd in range(max(1, o.max_rounds)):
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
                 status, reason = Status.TIME_LIMIT, "time limit reached before the solve"
                 break
-            fixed, moving, trusts = self.pairs_at(xs)
+            new_f, new_m, trusts = self.pairs_at(xs, o.pair_reach_mm)
+            fixed, moving = sorted(set(fixed) | set(new_f)), sorted(set(moving) | set(new_m))
             g_pairs = self._pair_constraints(fixed, moving)
             self.n_pairs = len(fixed) + len(moving)
             # trust regions: |p_i - c_i|^2 <= r_i^2 (only where r_i is finite and smaller than the box)
@@ -756,6 +783,7 @@ class _Program:
             ubg = np.concatenate([ubg_own, *ub_tr, np.full(self.n_pairs, np.inf)])
             nlp = {"x": x, "f": J, "g": ca.vertcat(*g_own, *g_tr, *g_pairs)}
             ip = {"print_level": 0, "sb": "yes", "max_iter": int(o.max_iter), "tol": o.tol,
+                  "mumps_pivot_order": int(o.mumps_pivot_order),
                   "constr_viol_tol": o.constr_viol_tol, "max_wall_time": float(remaining),
                   "max_cpu_time": float(2 * remaining + 1.0)}
             keys = [("f",) + p for p in fixed] + [("m",) + p for p in moving]
@@ -788,7 +816,12 @@ class _Program:
                 break
             g_trv = gv[n_own:n_own + n_tr]
             ub_trv = np.concatenate(ub_tr) if ub_tr else np.zeros(0)
-            if not np.any(np.sqrt(np.maximum(g_trv, 0)) >= np.sqrt(ub_trv) - 1e-3):
+            touching = bool(np.any(np.sqrt(np.maximum(g_trv, 0)) >= np.sqrt(ub_trv) - 1e-3))
+            # pairs left out (further than the reach at the round's start) that the solution violates
+            f2, m2, _ = self.pairs_at(xs, 0.0)
+            miss_f, miss_m = sorted(set(f2) - set(fixed)), sorted(set(m2) - set(moving))
+            missing = bool(np.any(self.pair_values(xs, miss_f, miss_m) < 0)) if (miss_f or miss_m) else False
+            if not touching and not missing:
                 break
             lam_g = np.asarray(sol["lam_g"]).ravel()
             warm = (np.asarray(sol["lam_x"]).ravel(), lam_g[:n_own],
