@@ -163,7 +163,7 @@ class SelectionSpec(_Block):
     mip_gap: Annotated[float, Field(ge=0, lt=1)] = 1e-3
     max_iterations: Annotated[int, Field(gt=0)] = 4  # joint loop: MILP -> channels -> no-good cuts
     precheck_iterations: Annotated[int, Field(gt=0)] = 400  # quick obstacle-free RRT: reachable at all?
-    refine: bool = False  # CasADi refinement of all channels (measured 344 s for 9 gyn1 channels: opt-in)
+    refine: bool = True  # CasADi refinement of all channels (joint, sequential fallback)
     v150_max_percent: Annotated[float, Field(gt=0, le=100)] | None = None  # optional hot-spot cap in the MILP
 
 

@@ -4,18 +4,18 @@ Formulation (one channel; the joint program stacks several and couples them by s
 
 * **Pieces.** The channel's arcs (every piece but the straight dwell segment) are cut into ``n`` circular arc
   pieces: each RRT arc is split into ``ceil(length / piece_length_mm)`` equal sub-arcs, so the initial guess
-  is the RRT path *exactly* (it satisfies every dynamics equality). Each piece ``i`` has a variable length
+  is the RRT path *exactly* (it satisfies every dynamics equality). Piece ``i`` has a variable length
   ``h_i`` in ``[min_piece_length_mm, max_piece_length_mm]``.
 * **States.** Node ``i`` carries a position ``p_i`` and a unit tangent ``t_i`` (variables for ``i < n``); the
   end node ``p_n = segment.start_mm``, ``t_n = segment.direction`` is fixed (the dwell segment is not
-  optimised). A piece bends with the curvature vector ``u_i = kappa_max w_i`` (``w_i`` scaled, ``|w_i| <= 1``,
-  ``w_i . t_i = 0``).
+  optimised). A piece bends with the curvature vector ``u_i = kappa w_i`` (``w_i`` scaled, ``|w_i| <= 1``,
+  ``w_i . t_i = 0``, ``kappa = (1 - curvature_safety) / r_min``).
 * **Exact arc update** with ``x = |u|^2 h^2`` (no square root, smooth at ``u = 0``)::
 
       p_{i+1} = p_i + t_i h S(x) + u_i h^2 C(x),   t_{i+1} = t_i Cc(x) + u_i h S(x)
 
   where ``S(x) = sin(sqrt x)/sqrt x``, ``C(x) = (1 - cos sqrt x)/x``, ``Cc(x) = cos sqrt x`` are evaluated by
-  their Taylor series (9 terms, exact to round-off for ``x <= 3``; the bounds keep ``x <= 3 kappa_max^2
+  their Taylor series (9 terms, exact to round-off for ``x <= 3``; the bounds keep ``x <= 3 kappa^2
   h_max^2 = 0.75``). ``|t| = 1`` is preserved by the update when ``u . t = 0``, and ``t_n`` is a unit vector,
   so every tangent is unit at a solution.
 * **Entry.** ``p_0`` on the base plane (equality) inside the entry disk (``|p_0 - c|^2 <= r^2``); the tangent
@@ -23,40 +23,58 @@ Formulation (one channel; the joint program stacks several and couples them by s
   axis chord (<= 0.5 mm), whose direction is the arc's tangent at the chord midpoint (``s <= 0.25 mm``); the
   cone is geodesically convex, so both end tangents inside it keep that chord inside it too.
 * **Check points.** Each piece is checked at ``m = checks_per_piece`` points (its start node and
-  ``m - 1`` interior points at ``j h / m``), plus the fixed end node: consecutive check points are at most
-  ``s = h / m`` apart along the arc.
-* **Clearance** through a trilinear ``casadi.interpolant('linear')`` of the planner's clearance grid
-  restricted to a box around the channel(s) (node positions are bounded to that box shrunk by 1 mm, so check
-  points never leave the interpolated grid). With ``R = clearance_mm + margin_mm + extra_clearance_mm`` and
-  ``margin_mm = grid error + extra margin`` (as in the RRT) each check point must have
-  ``field >= sqrt(R^2 + (s/2)^2) + kappa_max s^2 / 8``: the union of the wall-free balls around two
-  consecutive check points covers their chord with radius ``R`` (the RRT's argument), the arc lies within the
-  sagitta ``kappa_max s^2 / 8`` of the chord, and ``margin_mm`` covers the grid's interpolation error. At a
-  node, ``s^2`` is the sum of the squares of both adjacent sub-interval lengths (at least the larger one).
-* **Height** above the base ``>= kappa_max s^2 / 8`` at every check point but the entry point (``== 0``).
-* **Separation** as smooth point-to-point constraints (instead of node-to-segment distances, whose clipping
-  is not differentiable): a check point ``a`` (sub-interval ``s_a``) and a point ``b`` (a check point of a
-  channel refined in the same program, sub-interval ``s_b``, or a vertex of a fixed axis polyline with spacing
-  ``s_b``) must satisfy ``|a - b|^2 >= (D + sag_a + sag_b)^2 + (s_a/2)^2 + (s_b/2)^2`` with ``D = separation_mm
-  + separation_margin_mm``; applied twice, the chord argument above gives distance ``>= D`` between the curves.
-  Pairs are pruned with KD-trees (the ``pair_neighbors`` nearest points of every other channel within
-  ``pair_reach_mm``) on the initial guess; after a solve the pairs are recomputed at the solution and the
-  program is solved again from there while a missing pair is violated (at most ``max_pair_rounds`` solves).
-* **Objective** (per channel): ``sum h_i + w_bend sum |u_i|^2 h_i - w_clear sum_k ds_k smin(field_k - R,
+  ``m - 1`` interior points at ``j h / m``), plus the fixed end node: consecutive check points are
+  ``s = h / m`` apart along the arc. The interior points are *lifted* (variables tied to the arc by
+  equalities), so each clearance and separation constraint depends on a handful of variables.
+* **Clearance** through an interpolant of the planner's clearance grid restricted to a box around the
+  channel(s); node positions are bounded to that box minus one cell + 0.5 mm and the lifted points to the
+  interpolant's valid part. Default ``interpolation="cubic"``: ``casadi.Function.bspline`` of degree 3 whose
+  coefficients are the grid values (a C2 smoothing that reproduces linear fields; no fit, so it builds in
+  milliseconds); its margin is its largest over-estimate of the exact wall distance at 4 000 sample points
+  of the box (x 1.25, as the planner does for its grid), at least the grid's error, plus the case's extra
+  margin. ``"linear"`` is CasADi's trilinear interpolant, identical to the planner's lookup (and its
+  margin); on gyn1 its kinks made IPOPT cycle to the iteration limit. With ``R = clearance_mm + margin +
+  extra_clearance_mm`` each check point must have ``clearance >= sqrt(R^2 + (s/2)^2) + kappa s^2 / 8``: the
+  wall-free balls around two consecutive check points cover their chord with radius ``R`` (the RRT's
+  argument) and the arc lies within the sagitta ``kappa s^2 / 8`` of the chord. At a node ``s^2`` is the sum
+  of the squares of both adjacent sub-intervals. The fixed end node uses the planner's own grid value.
+* **Height** above the base ``>= kappa s^2 / 8`` at every check point but the entry point (``== 0``).
+* **Separation**, node-to-segment: a check point ``a`` (sub-interval ``s_a``, sagitta ``sag_a`` including the
+  0.5 mm output chords') and a chord ``c`` -- of a fixed axis (chords through its vertices, deviating at most
+  ``fixed_chord_sag_mm`` from it, the exact deviation ``sag_c`` added) or between consecutive check points of
+  another channel in the same program -- must satisfy ``dist(a, c)^2 >= (D + mu + sag_a + sag_c)^2 +
+  s_a^2 / 4`` (``D = separation_mm``; ``mu = separation_margin_mm`` except on the last piece, next to the
+  fixed dwell segment, where an RRT path may be tight). The squared point-segment distance is C1. One
+  channel's check points against the other's chords bound the distance between the curves, so each pair of
+  channels is constrained one way. Pairs are found with KD-trees.
+* **Trust-region rounds.** Nodes stay within ``trust_region_mm`` of the round's start (more for nodes far
+  from every other channel); pairs are those within the largest requirement + ``pair_reach_mm`` at the
+  round's start; a round whose solution touches a trust radius, or violates a pair left out (all pairs are
+  re-checked at the solution), starts another from there, warm-started (``max_rounds``). The derivatives of
+  the parts that stay fixed are built once per program, and a solver is rebuilt only when the pair set grows.
+  The Lagrangian's Hessian is assembled by hand for the interpolant (one 3 x 3 block per check point from one
+  mapped value/gradient/Hessian call; CasADi's AD through a mapped interpolant cost ~0.25 s per Hessian on
+  gyn1) and by AD for the rest.
+* **Objective** (per channel): ``sum h_i + w_bend sum |u_i|^2 h_i - w_clear sum_k ds_k smin(clearance_k - R,
   cap) + w_h sum (h_{i+1} - h_i)^2`` -- length (mm), bending energy (``w_bend`` in mm^2: a 90 degree turn at
-  r_min costs ``w_bend * pi / (2 r_min)`` mm), a reward for clearance above the minimum, capped at ``cap``
-  (``ds_k`` = the *initial* sub-interval lengths, so the reward cannot pay for extra length), and a tiny
-  regulariser that removes the degeneracy of splitting a straight stretch between pieces. With
-  ``keep_length`` the total length may not exceed the RRT path's.
+  r_min costs ``w_bend * pi / (2 r_min)`` = 1.6 mm of length), a reward for clearance above the minimum,
+  smoothly capped at ``cap`` (``ds_k`` = the *initial* sub-interval lengths, so the reward cannot pay for
+  extra length; at most ``w_clear * cap`` = 0.05 mm per mm of channel), and a tiny regulariser that removes
+  the degeneracy of splitting a straight stretch between pieces. With ``keep_length`` the length may not
+  exceed the seed's.
 
 A refined channel is rebuilt as exact :class:`ArcPiece` records (curvature ``|u_i|``, normal ``u_i / |u_i|``,
 straight below 1e-9 / mm) plus the unchanged dwell segment, sampled by :func:`make_channel`, and checked with
-:func:`jointopt.evaluate.verify_channels` and exact polyline distances to the other channels; when it fails
-(or IPOPT fails) the RRT channel is returned with ``replaced_by_rrt=True`` and the reason.
+:func:`jointopt.evaluate.verify_channels` and exact polyline distances to the other channels; when it fails,
+is not shorter, or IPOPT fails, the RRT channel is returned with ``replaced_by_rrt=True`` and the reason.
 
-Statuses (``Status`` values): ``optimal``, ``optimal_inaccurate`` (IPOPT's acceptable level), ``infeasible``,
-``iteration_limit``, ``time_limit``, ``solver_error``. An iterate stopped by a limit is still used when it is
-feasible and passes verification.
+Statuses (``Status`` values): ``optimal``, ``optimal_inaccurate`` (IPOPT's acceptable level), ``infeasible``
+(IPOPT's infeasibility detection or a failed restoration), ``iteration_limit``, ``time_limit``,
+``solver_error``. An iterate stopped by a limit is still used when it is feasible and passes verification.
+
+Measured (gyn1, 9 RRT channels, 2 shared cores): sequential refinement 26 s in all (0.7-9 s and 36-344 IPOPT
+iterations per channel), total length 609.3 -> 555.8 mm, none replaced. See ``RefineOptions.joint_max_pairs``
+for the joint program.
 """
 from __future__ import annotations
 
@@ -114,13 +132,15 @@ class RefineOptions:
     length_regularization_per_mm: float = 1e-2
     #: clearance demanded on top of the environment's clearance + margin (mm)
     extra_clearance_mm: float = 0.0
-    #: separation demanded on top of the case's separation (mm); covers chord-vs-arc round-off
+    #: separation demanded on top of the case's separation (mm; not on the last piece), a safety margin on
+    #: top of the exact chord and sagitta terms
     separation_margin_mm: float = 0.02
     #: the curvature bound used is (1 - curvature_safety) / r_min, so round-off never breaks verification
     curvature_safety: float = 1e-3
     #: the entry cone used is max_entry_angle_deg - entry_angle_margin_deg
     entry_angle_margin_deg: float = 0.01
-    #: the total length may not exceed the initial (RRT) length
+    #: a channel's length may not exceed its seed's (the RRT path, or the sequential result in the joint
+    #: program); a refined channel that is not shorter is not used
     keep_length: bool = True
     #: fixed axes enter the separation constraints as chords through their vertices, at most this long and
     #: deviating at most this much from the axis (the deviation is added to the requirement)
@@ -128,14 +148,21 @@ class RefineOptions:
     fixed_chord_sag_mm: float = 0.005
     #: node positions stay within this distance of each round's start (mm; nodes far from the other channels
     #: get more) ...
-    trust_region_mm: float = 2.5
+    trust_region_mm: float = 4.0
     #: ... separation pairs are the check points and chords within the largest requirement + this (mm) at
-    #: the round's start (with 2 trust_region_mm < requirement + reach no check point can pass another
-    #: channel unseen) ...
+    #: the round's start (the solution is re-checked against all pairs) ...
     pair_reach_mm: float = 2.0
     #: ... for at most this many rounds (a round whose solution touches a trust radius, or violates a pair
     #: left out, starts another, warm-started)
     max_rounds: int = 8
+    #: the joint program starts from the sequential result ("sequential", which is then also the fallback)
+    #: or from the RRT paths ("rrt"; on gyn1 this took > 300 s)
+    joint_seed: str = "sequential"
+    #: the joint program is skipped (the sequential result kept) when it would start with more separation
+    #: pairs: pairs couple the channels where they crowd (at the entry), and the KKT factorisation grows
+    #: with that cluster (gyn1, 9 channels, ~8 900 pairs: ~0.35 s per IPOPT iteration; forced, the joint
+    #: program hit a 600 s limit after 2 rounds / 445 iterations, its first round gaining 0.6 % of objective)
+    joint_max_pairs: int = 4000
     #: MUMPS fill-reducing ordering (IPOPT's mumps_pivot_order; 5 = METIS was 2x faster than the default on
     #: the joint program)
     mumps_pivot_order: int = 5
@@ -146,7 +173,7 @@ class RefineOptions:
     interpolation: str = "cubic"
     #: sample points used to measure the cubic interpolant's over-estimate of the exact clearance
     margin_samples: int = 4000
-    #: IPOPT
+    #: IPOPT, per solve; the time limit is per program (one channel in sequential mode, the joint program)
     max_iter: int = 300
     time_limit_s: float = 60.0
     tol: float = 1e-6
@@ -157,6 +184,10 @@ class RefineOptions:
             raise ValueError("checks_per_piece must be >= 1")
         if not 0 < self.min_piece_length_mm <= self.piece_length_mm <= self.max_piece_length_mm:
             raise ValueError("need 0 < min_piece_length_mm <= piece_length_mm <= max_piece_length_mm")
+        if self.interpolation not in ("cubic", "linear"):
+            raise ValueError("interpolation must be 'cubic' or 'linear'")
+        if self.joint_seed not in ("sequential", "rrt"):
+            raise ValueError("joint_seed must be 'sequential' or 'rrt'")
 
 
 @dataclass(frozen=True, slots=True)
@@ -331,8 +362,8 @@ class _Block:
 class _Grid:
     """The clearance interpolant on the planner's grid restricted to a box around some channels (+ padding),
     the position bounds that keep check points inside it, and its clearance margin. Built once and shared by
-    every program on the same channels: CasADi caches the interpolant's derivatives on the Function, and
-    for the cubic B-spline they are the expensive part (~1 s per 300k grid nodes)."""
+    every program on the same channels (CasADi caches the interpolant's derivative functions, and the margin
+    is measured once)."""
 
     def __init__(self, env, points, options: RefineOptions):
         self.ca = _casadi()
@@ -427,7 +458,7 @@ class _Program:
         self.kmax = (1.0 - options.curvature_safety) / ch.min_bend_radius_mm
         self.D_sep = float(env.separation_mm)  # (the margin is per check point: mu)
         self.inits = [_initial_guess(c, options.piece_length_mm) for c in channels]
-        self.extra_ipopt: dict = {}  # for experiments only
+        self.extra_ipopt: dict = {}  # IPOPT options merged last (debugging, e.g. print_level)
         self.grid = grid if grid is not None else _Grid(env, [i.P for i in self.inits], options)
         self.clr = self.grid.clr
         self.R_clear = env.clearance_mm + self.grid.margin_mm + options.extra_clearance_mm
@@ -441,6 +472,8 @@ class _Program:
         for owner, poly in chords:
             c0, c1, sg = _coarse_chords(np.asarray(poly, dtype=float), options.fixed_chord_mm,
                                         options.fixed_chord_sag_mm)
+            keep = np.linalg.norm(c1 - c0, axis=1) > 1e-9  # (repeated vertices)
+            c0, c1, sg = c0[keep], c1[keep], sg[keep]
             F0.append(c0), F1.append(c1), Fsag.append(sg), Fown.append(np.full(len(sg), owner))
         self.F0 = np.vstack(F0) if F0 else np.zeros((0, 3))
         self.F1 = np.vstack(F1) if F1 else np.zeros((0, 3))
@@ -482,8 +515,9 @@ class _Program:
         h_lo = np.minimum(o.min_piece_length_mm, init.H)
         h_hi = np.maximum(o.max_piece_length_mm, init.H)
         nz = n * (m - 1)
-        lbx = np.concatenate([np.tile(self.grid.pos_lo, n), np.full(6 * n, -1.0), h_lo, np.tile(self.grid.valid_lo, nz)])
-        ubx = np.concatenate([np.tile(self.grid.pos_hi, n), np.full(6 * n, 1.0), h_hi, np.tile(self.grid.valid_hi, nz)])
+        gr = self.grid
+        lbx = np.concatenate([np.tile(gr.pos_lo, n), np.full(6 * n, -1.0), h_lo, np.tile(gr.valid_lo, nz)])
+        ubx = np.concatenate([np.tile(gr.pos_hi, n), np.full(6 * n, 1.0), h_hi, np.tile(gr.valid_hi, nz)])
         x0 = np.clip(x0, lbx, ubx)
 
         g, lbg, ubg = [], [], []
@@ -633,21 +667,22 @@ class _Program:
                 fixed += [(a, int(k), int(f)) for k, f in zip(kk[keep][order], ff[keep][order])]
         for a in range(nb):
             for bb in range(a + 1, nb):
-                lim_a = np.full(len(qs[a]), R + b2 + extra)
-                cand = trees[bb].query_ball_point(qs[a], lim_a[0])
-                last_a, last_b = len(qs[a]) - 1, len(qs[bb]) - 1
+                B = self.blocks[bb]
+                c0, c1 = qs[bb][B.order[:-1]], qs[bb][B.order[1:]]
+                half = 0.5 * np.linalg.norm(c1 - c0, axis=1)
+                lim = R + b2 + extra
+                cand = cKDTree(0.5 * (c0 + c1)).query_ball_point(qs[a], lim + half.max())
                 for k, cs in enumerate(cand):
                     if not cs:
                         continue
                     cs = np.asarray(sorted(cs))
-                    d = np.linalg.norm(qs[bb][cs] - qs[a][k], axis=1)
-                    cs = cs[d <= lim_a[k]]
-                    moving += [(a, k, bb, int(t)) for t in cs if not (k == last_a and t == last_b)]
+                    d = _point_segment_distance(np.repeat(qs[a][k][None], len(cs), 0), c0[cs], c1[cs])
+                    moving += [(a, k, bb, int(t)) for t in cs[d <= lim]]
         return fixed, moving, trusts
 
     def pair_values(self, xs, fixed, moving) -> np.ndarray:
         """The separation constraints ``fixed`` + ``moving`` evaluated at ``xs`` (>= 0: satisfied)."""
-        qs, s2, _ = self._numeric(xs)
+        qs, s2, hm2 = self._numeric(xs)
         kq = self.kmax / 8
         out_sag = _OUT_CHORD_MM ** 2 * kq
         out = []
@@ -656,16 +691,21 @@ class _Program:
             base = self.D_sep + self.blocks[a].mu[k] + out_sag + self.Fsag[f]
             out.append(d * d - ((base + s2[a][k] * kq) ** 2 + s2[a][k] / 4))
         for a, k, b, t in moving:
-            d2 = float(np.sum((qs[a][k] - qs[b][t]) ** 2))
-            base = self.D_sep + min(self.blocks[a].mu[k], self.blocks[b].mu[t]) + 2 * out_sag
-            out.append(d2 - ((base + (s2[a][k] + s2[b][t]) * kq) ** 2 + s2[a][k] / 4 + s2[b][t] / 4))
+            B = self.blocks[b]
+            i0, i1 = B.order[t], B.order[t + 1]
+            d = _point_segment_distance(qs[a][k][None], qs[b][i0][None], qs[b][i1][None])[0]
+            sb = hm2[b][t // B.m]
+            base = self.D_sep + min(self.blocks[a].mu[k], B.mu[i1]) + 2 * out_sag
+            out.append(d * d - ((base + (s2[a][k] + sb) * kq) ** 2 + s2[a][k] / 4))
         return np.asarray(out)
 
     def _pair_constraints(self, fixed, moving):
         """Separation constraints (SX, vectorised) with a check point ``a`` (sub-interval ``s_a``, sagitta
         ``sag_a`` including the output chords'): to a fixed chord ``c`` (deviating ``<= sag_c`` from its
-        axis), ``dist(a, c)^2 >= (D + mu_a + sag_a + sag_c)^2 + s_a^2 / 4`` (node-to-segment, C1); to a check
-        point ``b`` of another channel, ``|a - b|^2 >= (D + mu + sag_a + sag_b)^2 + s_a^2 / 4 + s_b^2 / 4``."""
+        axis) or a chord between consecutive check points of another channel in the program (``sag_c`` = its
+        arc's sagitta + the output chords'), ``dist(a, c)^2 >= (D + mu + sag_a + sag_c)^2 + s_a^2 / 4``
+        (node-to-segment, C1 in the points). Checking one channel's check points against the other's chords
+        bounds the distance between the two curves, so each pair of channels is constrained one way."""
         ca = self.ca
         kq = self.kmax / 8
         out_sag = _OUT_CHORD_MM ** 2 * kq
@@ -684,21 +724,26 @@ class _Program:
             base = ca.DM((self.D_sep + mu_all[ia] + out_sag + self.Fsag[ff])[None, :])
             out.append(ca.vec(d2 - ((base + sa * kq) ** 2 + sa / 4)))
         if moving:
+            hm2all = ca.horzcat(*[blk.hm2 for blk in blocks])
+            poffs = np.cumsum([0] + [blk.n for blk in blocks])
             ia = [int(offs[a] + k) for a, k, _, _ in moving]
-            ib = [int(offs[b] + t) for _, _, b, t in moving]
-            d = Qall[:, ia] - Qall[:, ib]
-            sa, sb = s2all[ia], s2all[ib]
-            base = ca.DM((self.D_sep + np.minimum(mu_all[ia], mu_all[ib]) + 2 * out_sag)[None, :])
-            out.append(ca.vec(ca.sum1(d * d) - ((base + (sa + sb) * kq) ** 2 + sa / 4 + sb / 4)))
+            i0 = [int(offs[b] + blocks[b].order[t]) for _, _, b, t in moving]
+            i1 = [int(offs[b] + blocks[b].order[t + 1]) for _, _, b, t in moving]
+            pc = [int(poffs[b] + t // blocks[b].m) for _, _, b, t in moving]
+            mub = np.array([blocks[b].mu[blocks[b].order[t + 1]] for _, _, b, t in moving])
+            sa, sb = s2all[ia], hm2all[pc]
+            d2 = _casadi_segment_d2(ca, Qall[:, ia], Qall[:, i0], Qall[:, i1])
+            base = ca.DM((self.D_sep + np.minimum(mu_all[ia], mub) + 2 * out_sag)[None, :])
+            out.append(ca.vec(d2 - ((base + (sa + sb) * kq) ** 2 + sa / 4)))
         return out
 
-    def _hess_lag(self, x, g_other):
-        """The Lagrangian's Hessian, assembled: CasADi's AD for everything but the interpolant, whose second
-        derivatives enter as one 3 x 3 block per check point (from one mapped value/gradient/Hessian call).
-        ``g_other`` : the constraints after the blocks' own ones (trust regions, separation)."""
+    def _hess_own(self, x):
+        """The Hessian of the objective and the blocks' own constraints (upper triangle), as a function of
+        (x, lam_f, lam_g_own): CasADi's AD for everything but the interpolant, whose second derivatives enter
+        as one 3 x 3 block per check point (from one mapped value/gradient/Hessian call); AD through a mapped
+        interpolant costs one map call per colour of the Hessian."""
         ca, o = self.ca, self.o
-        n_own = sum(int(sum(len(v) for v in blk.lbg)) for blk in self.blocks)
-        n_g = n_own + int(sum(e.shape[0] for e in g_other))
+        n_g = sum(int(sum(len(v) for v in blk.lbg)) for blk in self.blocks)
         lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", n_g)
         L = 0
         rows, cols, vals = [], [], []
@@ -730,20 +775,49 @@ class _Program:
                         vals.append(c[k] * Hs[3 * j + i, k] + e[k] * G[i, k] * G[j, k])
             g0 += nb_g
             x0 += blk.x.shape[0]
-        if g_other:
-            L = L + ca.dot(lam_g[g0:], ca.vertcat(*g_other))
         H = ca.triu(ca.hessian(L, x)[0])
         nx = x.shape[0]
         H = H + ca.SX.triplet(rows, cols, ca.vertcat(*vals), nx, nx)
-        return ca.Function("hess_lag", [x, ca.SX(0, 1), lam_f, lam_g], [H],
-                           ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"])
+        return ca.Function("hess_own", [x, lam_f, lam_g], [H])
+
+    def _derivatives(self, x, c_par, g_own, f):
+        """Derivative functions of the parts that stay the same in every round (built once)."""
+        ca = self.ca
+        p0 = ca.SX.sym("p", c_par.shape[0])  # (the objective does not depend on the trust centres)
+        return {"grad_f": ca.Function("grad_f", [x, p0], [f, ca.gradient(f, x)], ["x", "p"], ["f", "grad_f_x"]),
+                "jac_own": ca.Function("jac_own", [x], [g_own, ca.jacobian(g_own, x)]),
+                "hess_own": self._hess_own(x), "f": ca.Function("f", [x], [f]),
+                "g_own": ca.Function("g_own", [x], [g_own])}
+
+    def _round_nlp(self, x, c_par, d, g_round):
+        """The NLP of one round (MX): the fixed parts' derivative functions plus those of this round's trust
+        region and separation constraints (``g_round``, SX in x and the centre parameter)."""
+        ca = self.ca
+        lam = ca.SX.sym("lam", g_round.shape[0])
+        jac_r = ca.Function("jac_r", [x, c_par], [g_round, ca.jacobian(g_round, x)])
+        hess_r = ca.Function("hess_r", [x, c_par, lam], [ca.triu(ca.hessian(ca.dot(lam, g_round), x)[0])])
+        xm, pm = ca.MX.sym("x", x.shape[0]), ca.MX.sym("p", c_par.shape[0])
+        lfm = ca.MX.sym("lam_f")
+        n_own = d["g_own"].size1_out(0)
+        lgm = ca.MX.sym("lam_g", n_own + g_round.shape[0])
+        g_o, J_o = d["jac_own"](xm)
+        g_r, J_r = jac_r(xm, pm)
+        jac_g = ca.Function("jac_g", [xm, pm], [ca.vertcat(g_o, g_r), ca.vertcat(J_o, J_r)], ["x", "p"],
+                            ["g", "jac_g_x"])
+        H = d["hess_own"](xm, lfm, lgm[:n_own]) + hess_r(xm, pm, lgm[n_own:])
+        hess_lag = ca.Function("hess_lag", [xm, pm, lfm, lgm], [H], ["x", "p", "lam_f", "lam_g"],
+                               ["triu_hess_gamma_x_x"])
+        g_fn = ca.Function("g_r", [x, c_par], [g_round])
+        nlp = {"x": xm, "p": pm, "f": d["f"](xm), "g": ca.vertcat(d["g_own"](xm), g_fn(xm, pm))}
+        return nlp, {"grad_f": d["grad_f"], "jac_g": jac_g, "hess_lag": hess_lag}
 
     # -- solve -----------------------------------------------------------------------------------------
     def solve(self, deadline: float):
-        """Solve in trust-region rounds: every node stays within its trust radius of the round's start, so the
-        separation pairs chosen at the start are all that can become active; a round whose solution touches a
-        trust radius starts another one from there, warm-started. Returns (status, reason, iterations, xs,
-        objective per block)."""
+        """Solve in trust-region rounds. Every node stays within its trust radius of the round's start (a
+        constraint whose centre is a parameter); the separation pairs are those near the round's start, and a
+        round whose solution touches a trust radius, or violates a pair left out, starts another from there,
+        warm-started. A solver is rebuilt only when the pair set grows. Returns (status, reason, iterations,
+        xs, objective per block)."""
         ca, o = self.ca, self.o
         xs = [blk.x0 for blk in self.blocks]
         iters = 0
@@ -758,48 +832,56 @@ class _Program:
         lbx = np.concatenate([b.lbx for b in self.blocks])
         ubx = np.concatenate([b.ubx for b in self.blocks])
         n_own = len(lbg_own)
+        # trust regions |p_i - c_i|^2 <= r_i^2 on every node, the centres c a parameter
+        c_par = ca.SX.sym("c", int(sum(3 * blk.n for blk in self.blocks)))
+        g_tr, off = [], 0
+        for blk in self.blocks:
+            Pb = blk.x[:3 * blk.n].reshape((3, blk.n))
+            g_tr.append(ca.vec(ca.sum1((Pb - c_par[off:off + 3 * blk.n].reshape((3, blk.n))) ** 2)))
+            off += 3 * blk.n
+        n_tr = int(sum(blk.n for blk in self.blocks))
+        derivs = self._derivatives(x, c_par, ca.vertcat(*g_own), J)
         warm = None  # (lam_x, lam_g of the own constraints, {pair: lam_g}) of the previous round
         fixed, moving = [], []  # separation pairs, kept from round to round
+        round_nlp, keys = None, []
         for rnd in range(max(1, o.max_rounds)):
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
                 status, reason = Status.TIME_LIMIT, "time limit reached before the solve"
                 break
             new_f, new_m, trusts = self.pairs_at(xs, o.pair_reach_mm)
-            fixed, moving = sorted(set(fixed) | set(new_f)), sorted(set(moving) | set(new_m))
-            g_pairs = self._pair_constraints(fixed, moving)
-            self.n_pairs = len(fixed) + len(moving)
-            # trust regions: |p_i - c_i|^2 <= r_i^2 (only where r_i is finite and smaller than the box)
-            g_tr, ub_tr = [], []
-            for blk, xb, tr in zip(self.blocks, xs, trusts):
-                Pb = blk.x[:3 * blk.n].reshape((3, blk.n))
-                Cb = xb[:3 * blk.n].reshape(blk.n, 3).T
-                sel = np.nonzero(tr < 1e3)[0].tolist()
-                if sel:
-                    g_tr.append(ca.vec(ca.sum1((Pb[:, sel] - ca.DM(Cb[:, sel])) ** 2)))
-                    ub_tr.append(tr[sel] ** 2)
-            n_tr = int(sum(len(u) for u in ub_tr))
-            lbg = np.concatenate([lbg_own, np.full(n_tr, -np.inf), np.zeros(self.n_pairs)])
-            ubg = np.concatenate([ubg_own, *ub_tr, np.full(self.n_pairs, np.inf)])
-            nlp = {"x": x, "f": J, "g": ca.vertcat(*g_own, *g_tr, *g_pairs)}
+            add_f, add_m = set(new_f) - set(fixed), set(new_m) - set(moving)
+            if add_f or add_m or round_nlp is None:  # (derivatives are rebuilt only for a new pair set)
+                fixed, moving = sorted(set(fixed) | add_f), sorted(set(moving) | add_m)
+                g_pairs = self._pair_constraints(fixed, moving)
+                self.n_pairs = len(fixed) + len(moving)
+                keys = [("f",) + p for p in fixed] + [("m",) + p for p in moving]
+                round_nlp = self._round_nlp(x, c_par, derivs, ca.vertcat(*g_tr, *g_pairs))
+            nlp, funcs = round_nlp
             ip = {"print_level": 0, "sb": "yes", "max_iter": int(o.max_iter), "tol": o.tol,
-                  "mumps_pivot_order": int(o.mumps_pivot_order),
-                  "constr_viol_tol": o.constr_viol_tol, "max_wall_time": float(remaining),
-                  "max_cpu_time": float(2 * remaining + 1.0)}
-            keys = [("f",) + p for p in fixed] + [("m",) + p for p in moving]
-            args = {"x0": np.clip(np.concatenate(xs), lbx, ubx), "lbx": lbx, "ubx": ubx, "lbg": lbg, "ubg": ubg}
-            if warm is not None:  # a later round starts from the previous solution and its multipliers
-                lam_x, lam_own, lam_pairs = warm
-                args["lam_x0"] = lam_x
-                args["lam_g0"] = np.concatenate([lam_own, np.zeros(n_tr), [lam_pairs.get(k, 0.0) for k in keys]])
+                  "mumps_pivot_order": int(o.mumps_pivot_order), "constr_viol_tol": o.constr_viol_tol,
+                  "max_wall_time": float(remaining), "max_cpu_time": float(2 * remaining + 1.0)}
+            if warm is not None:  # later rounds start from the previous solution and its multipliers
                 ip.update({"warm_start_init_point": "yes", "mu_init": 1e-4, "warm_start_bound_push": 1e-6,
                            "warm_start_bound_frac": 1e-6, "warm_start_slack_bound_push": 1e-6,
                            "warm_start_slack_bound_frac": 1e-6, "warm_start_mult_bound_push": 1e-6})
             ip.update(self.extra_ipopt)
             try:
-                solver = ca.nlpsol("refine", "ipopt", nlp, {"print_time": False, "error_on_fail": False,
-                                                            "hess_lag": self._hess_lag(x, [*g_tr, *g_pairs]),
-                                                            "ipopt": ip})
+                solver = ca.nlpsol("refine", "ipopt", nlp,
+                                   {"print_time": False, "error_on_fail": False, "ipopt": ip, **funcs})
+            except RuntimeError as exc:
+                return Status.SOLVER_ERROR, f"IPOPT setup failed: {str(exc).splitlines()[0][:200]}", iters, xs, None
+            centres = np.concatenate([xb[:3 * blk.n] for blk, xb in zip(self.blocks, xs)])
+            ub_tr = np.concatenate([np.where(tr < 1e3, tr ** 2, 1e12) for tr in trusts])
+            lbg = np.concatenate([lbg_own, np.full(n_tr, -np.inf), np.zeros(self.n_pairs)])
+            ubg = np.concatenate([ubg_own, ub_tr, np.full(self.n_pairs, np.inf)])
+            args = {"x0": np.clip(np.concatenate(xs), lbx, ubx), "p": centres, "lbx": lbx, "ubx": ubx,
+                    "lbg": lbg, "ubg": ubg}
+            if warm is not None:
+                lam_x, lam_own, lam_pairs = warm
+                args["lam_x0"] = lam_x
+                args["lam_g0"] = np.concatenate([lam_own, np.zeros(n_tr), [lam_pairs.get(k, 0.0) for k in keys]])
+            try:
                 sol = solver(**args)
             except RuntimeError as exc:
                 return Status.SOLVER_ERROR, f"IPOPT raised: {str(exc).splitlines()[0][:200]}", iters, xs, None
@@ -815,14 +897,17 @@ class _Program:
             if status not in (Status.OPTIMAL, Status.OPTIMAL_INACCURATE):
                 break
             g_trv = gv[n_own:n_own + n_tr]
-            ub_trv = np.concatenate(ub_tr) if ub_tr else np.zeros(0)
-            touching = bool(np.any(np.sqrt(np.maximum(g_trv, 0)) >= np.sqrt(ub_trv) - 1e-3))
+            touching = bool(np.any((ub_tr < 1e12) & (np.sqrt(np.maximum(g_trv, 0)) >= np.sqrt(ub_tr) - 1e-3)))
             # pairs left out (further than the reach at the round's start) that the solution violates
             f2, m2, _ = self.pairs_at(xs, 0.0)
             miss_f, miss_m = sorted(set(f2) - set(fixed)), sorted(set(m2) - set(moving))
             missing = bool(np.any(self.pair_values(xs, miss_f, miss_m) < 0)) if (miss_f or miss_m) else False
             if not touching and not missing:
                 break
+            if rnd + 1 == max(1, o.max_rounds):
+                reason += "; stopped at the round limit (feasible, possibly not locally optimal)"
+                if missing:
+                    status, reason = Status.ITERATION_LIMIT, reason + "; a separation pair left out is violated"
             lam_g = np.asarray(sol["lam_g"]).ravel()
             warm = (np.asarray(sol["lam_x"]).ravel(), lam_g[:n_own],
                     dict(zip(keys, lam_g[n_own + n_tr:])))
@@ -853,7 +938,9 @@ class _Program:
             defect = max(defect, float(np.linalg.norm(pe[0] - nxt)))
         straight = ArcPiece(frozen(seg.start_mm), frozen(seg.direction), frozen(_perp(seg.direction)), 0.0,
                             seg.length_mm)
-        ch = make_channel(blk.channel.id, seg, [*pieces, straight], TOL.axis_spacing_mm, origin="refined")
+        # (sampled a hair below the allowed spacing: piece lengths at their bounds are multiples of 0.5 mm,
+        # and a junction's 1e-8 mm continuity defect must not push a chord over TOL.axis_spacing_mm)
+        ch = make_channel(blk.channel.id, seg, [*pieces, straight], TOL.axis_spacing_mm - 1e-6, origin="refined")
         return ch, defect
 
 
@@ -871,7 +958,8 @@ def _verify(case, channels: list[Channel], other_axes) -> list[str]:
             if len(ax) >= 2:
                 d = polyline_polyline_distance(np.asarray(c.axis_mm), ax)
                 if d < sep:
-                    viol.append(f"channel {c.id}: {d:.3f} mm from fixed axis {j}, below {case.channel.separation_mm} mm")
+                    viol.append(f"channel {c.id}: {d:.3f} mm from fixed axis {j}, below "
+                                f"{case.channel.separation_mm} mm")
     return viol
 
 
@@ -919,12 +1007,15 @@ def _result(case, env, prog, b, channel, status, reason, iters, xs, objs, other_
     if _usable(status) and prog.last_violation <= 1e-5:
         ch, defect = prog.channel_from(b, xs[b])
         viol = [f"continuity defect {defect:.2e} mm"] if defect > 1e-5 else _verify(case, [ch], other_axes)
-        if prog.o.keep_length and ch.length_mm > L0 + 1e-6:
-            viol.append(f"refined length {ch.length_mm:.3f} mm exceeds the RRT's {L0:.3f} mm")
-        if not viol:
+        if not viol and prog.o.keep_length and ch.length_mm > L0:
+            # (within the solver's tolerance of the length bound: the RRT path was already as short)
+            reason = (f"{reason}; refined length {ch.length_mm:.7f} mm is not below the RRT's {L0:.7f} mm; kept "
+                      "the RRT path")
+        elif not viol:
             return RefineResult(ch, status.value, reason, iters, time.perf_counter() - t0, obj, L0, ch.length_mm,
                                 _grid_min(env, ch), False, c0)
-        reason = f"{reason}; refined channel failed verification ({viol[0]}); kept the RRT path"
+        else:
+            reason = f"{reason}; refined channel failed verification ({viol[0]}); kept the RRT path"
     elif _usable(status):
         reason = f"{reason}; constraint violation {prog.last_violation:.2e}; kept the RRT path"
     else:
@@ -934,14 +1025,23 @@ def _result(case, env, prog, b, channel, status, reason, iters, xs, objs, other_
 
 def refine_channels(case, env, channels, segments=None, *, options: RefineOptions = RefineOptions(),
                     joint: bool = True) -> tuple[list[RefineResult], dict]:
-    """Refine every channel: one NLP with all of them and every pairwise separation (``joint``), falling back
-    to sequential refinement (in order, each against the current version of all the others) when the joint
-    program fails or its result does not verify.
+    """Refine every channel.
+
+    Sequential refinement refines the channels in order, each against the current version of all the others
+    (so every step keeps the whole set valid). With ``joint``, one NLP with all channels and every pairwise
+    separation follows, seeded (``options.joint_seed = "sequential"``) with the sequential result, which is
+    then also the fallback when the joint program fails or its result does not verify; with ``"rrt"`` the
+    joint program starts from the RRT paths and the sequential pass runs only as the fallback.
 
     channels : sequence of Channel; segments : their dwell segments (matched by ``segment_id``; None = read
     them from the channels). Returns the per-channel results (same order) and stats: ``mode`` ("joint" or
-    "sequential"), ``time_s``, ``status``, ``iterations``, ``replaced`` (count), ``notes``, and for a failed
-    joint attempt ``joint_status`` / ``joint_reason``.
+    "sequential": whose channels are returned), ``time_s``, ``status``, ``iterations`` (all programs),
+    ``replaced`` (channels left on their RRT path), ``initial_length_mm`` / ``final_length_mm`` (sums),
+    ``notes`` (one line per channel kept on its RRT path, and why), and per stage ``sequential_*`` /
+    ``joint_*`` (``time_s``, ``iterations``, ``length_mm``, ``status``, ``reason``).
+
+    The joint program is skipped when it would start with more than ``options.joint_max_pairs`` separation
+    pairs (see there); on gyn1 it is, and the sequential result is returned.
     """
     t0 = time.perf_counter()
     channels = list(channels)
@@ -950,15 +1050,32 @@ def refine_channels(case, env, channels, segments=None, *, options: RefineOption
     stats: dict = {"channels": len(channels)}
     if not channels:
         return [], {**stats, "mode": "joint" if joint else "sequential", "time_s": 0.0, "status": "optimal",
-                    "iterations": 0, "replaced": 0, "notes": []}
+                    "iterations": 0, "replaced": 0, "initial_length_mm": 0.0, "final_length_mm": 0.0,
+                    "notes": []}
     # one interpolant for every program on these channels (its derivatives are built once)
     grid = _Grid(env, [np.asarray(c.axis_mm) for c in channels], options)
-    if joint and len(channels) > 1:
-        results, reason = _joint(case, env, channels, segs, options, grid, t0)
+    use_joint = joint and len(channels) > 1
+    seq = None
+    if not use_joint or options.joint_seed == "sequential":
+        seq = _sequential(case, env, channels, segs, options, grid, stats)
+    if use_joint:
+        tj = time.perf_counter()
+        seeds = [r.channel for r in seq] if seq is not None else channels
+        seed_rrt = [r.replaced_by_rrt for r in seq] if seq is not None else [True] * len(channels)
+        results, reason, iters = _joint(case, env, seeds, seed_rrt, channels, segs, options, grid, tj)
+        stats.update(joint_time_s=time.perf_counter() - tj, joint_iterations=iters)
         if results is not None:
+            stats.update(joint_status=results[0].status, joint_reason=results[0].reason,
+                         joint_length_mm=float(sum(r.final_length_mm for r in results)))
             return results, _stats(stats, "joint", results, t0)
-        stats["joint_reason"] = reason
-        stats["joint_status"] = reason.split(":", 1)[0]
+        stats.update(joint_status=reason.split(":", 1)[0], joint_reason=reason)
+        if seq is None:
+            seq = _sequential(case, env, channels, segs, options, grid, stats)
+    return seq, _stats(stats, "sequential", seq, t0)
+
+
+def _sequential(case, env, channels, segs, options, grid, stats) -> list[RefineResult]:
+    ts = time.perf_counter()
     results = []
     current = list(channels)
     for i in range(len(channels)):
@@ -966,44 +1083,55 @@ def refine_channels(case, env, channels, segments=None, *, options: RefineOption
         r = _refine_one(case, env, channels[i], segs[i], others, options, grid, time.perf_counter())
         results.append(r)
         current[i] = r.channel
-    return results, _stats(stats, "sequential", results, t0)
+    stats.update(sequential_time_s=time.perf_counter() - ts,
+                 sequential_iterations=int(sum(r.iterations for r in results)),
+                 sequential_length_mm=float(sum(r.final_length_mm for r in results)))
+    return results
 
 
-def _joint(case, env, channels, segs, options, grid, t0):
-    """The joint program; returns (results, "") or (None, "status: reason")."""
+def _joint(case, env, seeds, seed_rrt, rrt, segs, options, grid, t0):
+    """The joint program from ``seeds``; returns (results, "", iterations) or (None, "status: reason",
+    iterations). A channel whose joint result fails verification on its own keeps its seed (when the set then
+    verifies)."""
     try:
-        prog = _Program(case, env, channels, segs, [], options, grid)
+        prog = _Program(case, env, seeds, segs, [], options, grid)
     except ValueError as exc:
-        return None, f"solver_error: cannot refine: {exc}"
+        return None, f"solver_error: cannot refine: {exc}", 0
+    f0, m0, _ = prog.pairs_at([b.x0 for b in prog.blocks], options.pair_reach_mm)
+    if len(f0) + len(m0) > options.joint_max_pairs:
+        return None, (f"skipped: the joint program would start with {len(f0) + len(m0)} separation pairs "
+                      f"(> joint_max_pairs = {options.joint_max_pairs})"), 0
     status, reason, iters, xs, objs = prog.solve(t0 + options.time_limit_s)
     if not _usable(status) or prog.last_violation > 1e-5:
-        return None, f"{status.value}: {reason}"
-    built = [prog.channel_from(b, xs[b]) for b in range(len(channels))]
+        return None, f"{status.value}: {reason}", iters
+    built = [prog.channel_from(b, xs[b]) for b in range(len(seeds))]
     if max(d for _, d in built) > 1e-5:
-        return None, f"solver_error: {reason}; continuity defect {max(d for _, d in built):.2e} mm"
+        return None, f"solver_error: {reason}; continuity defect {max(d for _, d in built):.2e} mm", iters
     new = [c for c, _ in built]
     viol = _verify(case, new, [])
-    replaced = set()
-    if viol:
-        # find the channels that fail on their own, keep their RRT paths, and re-check the whole set
-        for b, c in enumerate(new):
-            if _verify(case, [c], []):
-                replaced.add(b)
-        final = [channels[b] if b in replaced else c for b, c in enumerate(new)]
-        if not replaced or _verify(case, final, []):
-            return None, f"{status.value}: {reason}; joint result failed verification ({viol[0]})"
+    # channels that fail on their own, or (with keep_length) came out longer than their seed, keep the seed
+    longer = {b for b, c in enumerate(new) if options.keep_length and c.length_mm > seeds[b].length_mm}
+    kept = set()
+    if viol or longer:
+        kept = longer | {b for b, c in enumerate(new) if _verify(case, [c], [])}
+        final = [seeds[b] if b in kept else c for b, c in enumerate(new)]
+        viol_final = _verify(case, final, [])
+        if viol_final or (viol and not kept):
+            first = (viol_final or viol)[0]
+            return None, f"{status.value}: {reason}; joint result failed verification ({first})", iters
         new = final
     dt = time.perf_counter() - t0
     out = []
-    for b, ch in enumerate(channels):
+    for b, ch in enumerate(rrt):
         c0 = _grid_min(env, ch)
-        if b in replaced:
-            out.append(RefineResult(ch, status.value, f"{reason}; refined channel failed verification; kept the "
-                                    "RRT path", iters, dt, objs[b], ch.length_mm, ch.length_mm, c0, True, c0))
-        else:
-            out.append(RefineResult(new[b], status.value, reason, iters, dt, objs[b], ch.length_mm,
-                                    new[b].length_mm, _grid_min(env, new[b]), False, c0))
-    return out, ""
+        why = reason if b not in kept else f"{reason}; joint result failed verification or was not shorter, kept " \
+                                           "the seed"
+        on_rrt = b in kept and seed_rrt[b]
+        if on_rrt:
+            why += " (the RRT path)"
+        out.append(RefineResult(new[b], status.value, why, iters, dt, objs[b], ch.length_mm, new[b].length_mm,
+                                _grid_min(env, new[b]), on_rrt, c0))
+    return out, "", iters
 
 
 def _stats(stats, mode, results, t0) -> dict:
@@ -1012,8 +1140,8 @@ def _stats(stats, mode, results, t0) -> dict:
     statuses = sorted({r.status for r in results})
     return {**stats, "mode": mode, "time_s": time.perf_counter() - t0,
             "status": statuses[0] if len(statuses) == 1 else ",".join(statuses),
-            "iterations": (results[0].iterations if mode == "joint" else sum(r.iterations for r in results)),
-            "replaced": sum(r.replaced_by_rrt for r in results),
+            "iterations": int(stats.get("sequential_iterations", 0) + stats.get("joint_iterations", 0)),
+            "replaced": int(sum(r.replaced_by_rrt for r in results)),
             "initial_length_mm": float(sum(r.initial_length_mm for r in results)),
             "final_length_mm": float(sum(r.final_length_mm for r in results)),
             "notes": notes}

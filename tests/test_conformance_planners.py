@@ -105,3 +105,15 @@ def test_same_seed_same_plan(open_box, planner):
     a = PLANNERS[planner](case, env, seg, 7)
     b = PLANNERS[planner](case, env, seg, 7)
     assert np.array_equal(a.channel.axis_mm, b.channel.axis_mm)
+
+
+@pytest.mark.parametrize("planner", PLANNERS)
+def test_every_seed_gives_a_verified_channel(open_box, planner):
+    """Planner and verification agree (entry angle on the first chord, self-clearance at 0.1 mm)."""
+    case, env = open_box
+    for seed in range(8):
+        for seg in (_segment([-5, 0, 45], [10, 0, 45]), _segment([12, 0, 35], [12, 0, 50])):
+            res = PLANNERS[planner](case, env, seg, seed)
+            if res.status == Status.EXACT_SOLUTION:
+                viol, _ = verify_channels(case, [channel_dict(res.channel)])
+                assert viol == [], (seed, viol)

@@ -197,6 +197,10 @@ class ArcRRT:
                 continue
             pieces = self._pieces(tree, j, (kappa, normal, length, p, t))
             axis = _sample_pieces(pieces, self.options.output_spacing_mm)
+            # the entry angle as verification measures it: on the first chord of the output axis
+            chord = normalize(axis[1] - axis[0])
+            if chord @ self.entry.inward < self.cos_alpha:
+                continue
             if not _self_clear(axis, self.separation_mm):
                 continue
             return pieces
@@ -250,6 +254,9 @@ def _self_clear(axis_mm: np.ndarray, separation_mm: float) -> bool:
     """Points farther apart along the axis than pi/2 * separation must be at least ``separation`` apart."""
     from scipy.spatial import cKDTree
 
+    from ..geometry import densify_polyline
+
+    axis_mm = densify_polyline(axis_mm, 0.1)  # the resolution verification uses
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(axis_mm, axis=0), axis=1))])
     pairs = cKDTree(axis_mm).query_pairs(separation_mm, output_type="ndarray")
     if len(pairs) == 0:
