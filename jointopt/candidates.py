@@ -88,7 +88,6 @@ def generate_candidates(case, env, *, rng: np.random.Generator) -> CandidateSet:
     from .planning import ChannelObstacles
 
     checker = env.checker(ChannelObstacles(), opts.check_spacing_mm)
-    field = env.field
     required = ch.clearance_mm + env.margin_mm + opts.segment_inset_mm
     tol_cover = opts.cover_tolerance_mm or w
     implant = case.implant.to_trimesh()
@@ -96,31 +95,40 @@ def generate_candidates(case, env, *, rng: np.random.Generator) -> CandidateSet:
     empty = CandidateSet((), frozen(np.zeros((0, 3))), np.zeros(0, dtype=bool), int(len(faces)), w)
     if len(faces) == 0:
         return empty
-    # offset the marked triangles inwards and sample them (a little deeper than required, so sampled points
-    # are valid despite interpolation)
-    offset = required + 0.05
+    reps = layer_points(implant, faces, env.field, depth_mm=required, required_mm=required, voxel_mm=w, rng=rng)
+    if len(reps) == 0:
+        return empty
+    segments, covered = _pack_pencils(reps, case, checker, tol_cover)
+    return CandidateSet(tuple(segments), frozen(reps), frozen(covered, dtype=bool), int(len(faces)), w)
+
+
+def layer_points(implant: trimesh.Trimesh, faces: np.ndarray, field, *, depth_mm: float, required_mm: float,
+                 voxel_mm: float, rng: np.random.Generator) -> np.ndarray:
+    """Representative points (one per ``voxel_mm`` voxel) of the marked triangles offset ``depth_mm`` inwards,
+    kept where the clearance field allows an axis (``required_mm`` from every wall)."""
+    # sample a little deeper than required, so sampled points are valid despite interpolation
+    offset = depth_mm + 0.05
     tri = implant.triangles[faces] - offset * implant.face_normals[faces][:, None, :]
-    samples = _sample_triangles(tri, spacing_mm=w / 4, rng=rng)
-    ok = (field(samples) >= required) & (field.walls.height_mm(samples) >= required)
+    samples = _sample_triangles(tri, spacing_mm=voxel_mm / 4, rng=rng)
+    ok = (field(samples) >= required_mm) & (field.walls.height_mm(samples) >= required_mm)
     samples = samples[ok]
     if len(samples) == 0:
-        return empty
+        return np.zeros((0, 3))
     lo = field.origin_mm
-    vox = np.floor((samples - lo) / w).astype(np.int64)
+    vox = np.floor((samples - lo) / voxel_mm).astype(np.int64)
     keys, inv = np.unique(vox, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     reps = np.zeros((len(keys), 3))
     np.add.at(reps, inv, samples)
     reps /= np.bincount(inv, minlength=len(keys))[:, None]
     # a representative must itself be a valid axis point; otherwise snap it to its voxel's deepest sample
-    bad = field(reps) < required
+    bad = field(reps) < required_mm
     if bad.any():
         depth = field(samples)
         for k in np.nonzero(bad)[0]:
             members = np.nonzero(inv == k)[0]
             reps[k] = samples[members[np.argmax(depth[members])]]
-    segments, covered = _pack_pencils(reps, case, checker, tol_cover)
-    return CandidateSet(tuple(segments), frozen(reps), frozen(covered, dtype=bool), int(len(faces)), w)
+    return reps
 
 
 def _sample_triangles(tri: np.ndarray, *, spacing_mm: float, rng: np.random.Generator) -> np.ndarray:
@@ -307,10 +315,43 @@ def _dist_to_segment(points, a, b):
     return np.linalg.norm(points - (a + s[:, None] * ab), axis=1)
 
 
-def generate_superset(case, env, base: CandidateSet, *, max_candidates: int) -> tuple[DwellSegment, ...]:
-    """A superset of the seed's segments over the same marked voxels, for the selection MILP: from every
-    (sub-sampled) marked voxel, along the patch's principal direction and the 21-direction fan, the longest
-    valid run of covered voxels and its two halves (several positions, lengths and orientations per region).
+def _layer_proposals(reps, checker, tol, w, min_len, max_len, sep, *, n_seeds: int):
+    """(covered count, start, tip) of the runs through one layer's representative points."""
+    fan = _direction_fan()
+    tree = cKDTree(reps)
+    all_idx = np.arange(len(reps))
+    out = []
+    for si in all_idx[:: max(1, len(all_idx) // n_seeds)]:
+        nb = tree.query_ball_point(reps[si], r=4 * w)
+        pts = reps[nb] - reps[nb].mean(axis=0)
+        dirs = [np.linalg.svd(pts, full_matrices=False)[2][0]] if len(nb) >= 3 else []
+        for d in [*dirs, *fan]:
+            run = _run_along(reps, all_idx, si, d, tol, w, max_len)
+            if run is None or len(run[0]) < 2:
+                continue
+            members = run[0]
+            variants = [members]
+            if len(members) >= 6:
+                half = len(members) // 2
+                variants += [members[:half + 1], members[half:]]
+            for mem in variants:
+                seg = _fit_segment(reps[mem], d, min_len, max_len)
+                seg = _validated(seg, checker, [], sep, min_len)
+                if seg is None:
+                    continue
+                a, b = seg
+                out.append((int((_dist_to_segment(reps, a, b) <= tol).sum()), a, b))
+    return out
+
+
+def generate_superset(case, env, base: CandidateSet, *, max_candidates: int, layers: int = 1,
+                      rng: np.random.Generator | None = None) -> tuple[DwellSegment, ...]:
+    """A superset of the seed's segments for the joint planner: from every (sub-sampled) marked voxel, along
+    the patch's principal direction and the 21-direction fan, the longest valid run of covered voxels and its
+    two halves (several positions, lengths and orientations per region). ``layers > 1`` adds deeper layers
+    under the same marked triangles, each one channel separation (``diameter + wall``) deeper than the last:
+    the seed packs its single layer full, so these are where a channel can be added to its layout (and, under
+    a hot-spot cap, dwells further from the tumour surface spread the dose more evenly).
     Near-duplicates (both ends within ``diameter`` of a kept segment's ends) are dropped; the seed's own segments
     come first, then by covered-voxel count. Ids are 0..k-1 in that order; every segment has a channel exit
     (:func:`has_exit`) at its proximal end.
@@ -327,36 +368,30 @@ def generate_superset(case, env, base: CandidateSet, *, max_candidates: int) -> 
     checker = env.checker(ChannelObstacles(), opts.check_spacing_mm)
     tol = opts.cover_tolerance_mm or w
     min_len = TIP_TO_FIRST_DWELL_MM + (opts.min_dwells_per_segment - 1) * step
-    fan = _direction_fan()
-    tree = cKDTree(reps)
-    all_idx = np.arange(len(reps))
     entry_c = case.entry.center_mm
+    layer_reps = [reps]
+    if layers > 1:
+        implant = case.implant.to_trimesh()
+        faces = mark_faces(implant, [t.mesh.to_trimesh() for t in case.targets], opts.mark_range_mm)
+        required = ch.clearance_mm + env.margin_mm + opts.segment_inset_mm
+        rng = rng if rng is not None else np.random.default_rng(0)
+        for k in range(1, layers):
+            pts = layer_points(implant, faces, env.field, depth_mm=required + k * ch.separation_mm,
+                               required_mm=required, voxel_mm=w, rng=rng)
+            if len(pts):
+                layer_reps.append(pts)
     proposals: list[tuple[int, np.ndarray, np.ndarray]] = []
     for s in base.segments:
         proposals.append((10**6, np.asarray(s.start_mm), np.asarray(s.tip_mm)))
-    seeds = all_idx[:: max(1, len(all_idx) // 80)]
-    for si in seeds:
-        nb = tree.query_ball_point(reps[si], r=4 * w)
-        pts = reps[nb] - reps[nb].mean(axis=0)
-        dirs = [np.linalg.svd(pts, full_matrices=False)[2][0]] if len(nb) >= 3 else []
-        for d in [*dirs, *fan]:
-            run = _run_along(reps, all_idx, si, d, tol, w, opts.max_segment_length_mm)
-            if run is None or len(run[0]) < 2:
-                continue
-            members = run[0]
-            variants = [members]
-            if len(members) >= 6:
-                half = len(members) // 2
-                variants += [members[:half + 1], members[half:]]
-            for mem in variants:
-                seg = _fit_segment(reps[mem], d, min_len, opts.max_segment_length_mm)
-                seg = _validated(seg, checker, [], ch.separation_mm, min_len)
-                if seg is None:
-                    continue
-                a, b = seg
-                count = int((_dist_to_segment(reps, a, b) <= tol).sum())
-                proposals.append((count, a, b))
-    proposals.sort(key=lambda p: -p[0])
+    # each layer's runs by covered count; layers interleaved rank by rank so every layer is represented
+    ranked = []
+    for pts in layer_reps:
+        props = _layer_proposals(pts, checker, tol, w, min_len, opts.max_segment_length_mm, ch.separation_mm,
+                                 n_seeds=80)
+        props.sort(key=lambda p: -p[0])
+        ranked.append(props)
+    for i in range(max((len(r) for r in ranked), default=0)):
+        proposals += [r[i] for r in ranked if i < len(r)]
     kept: list[DwellSegment] = []
     for count, a, b in proposals:
         if np.linalg.norm(b - entry_c) < np.linalg.norm(a - entry_c):

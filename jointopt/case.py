@@ -136,6 +136,10 @@ class DoseSpec(_Block):
     max_target_factor: Annotated[float, Field(ge=1)] = 1.5  # target dose above this x prescription is penalized
     max_dwell_time_s: PosFloat = 60.0  # upper bound per dwell (T_max of the dose-volume model)
     max_optimization_points: Annotated[int, Field(gt=0)] = 3000  # per structure, in the dose-volume MILP
+    v150_max_percent: Annotated[float, Field(gt=0, le=100)] | None = None  # dose-volume: hot-spot cap per target
+    dose_volume_method: str = "lp_sequence"  # "lp_sequence" (all dose points, jointopt.dvlp) or "milp"
+    lp_rounds: Annotated[int, Field(gt=0)] = 8  # rounds of the LP sequence
+    lp_polish: NonNegFloat = 0.5  # final LP counts target dose up to (1 + this) x prescription (lifts D90); 0 = off
     time_limit_s: PosFloat = 60.0
 
     @field_validator("optimizer")
@@ -152,19 +156,36 @@ class DoseSpec(_Block):
             raise ValueError("expected 'HIGHS' or 'CLARABEL'")
         return v
 
+    @field_validator("dose_volume_method")
+    @classmethod
+    def _dvm(cls, v: str) -> str:
+        if v not in ("lp_sequence", "milp"):
+            raise ValueError("expected 'lp_sequence' or 'milp'")
+        return v
+
 
 class SelectionSpec(_Block):
     """Joint dose-and-channel optimization (``--method optimized``)."""
 
-    max_candidates: Annotated[int, Field(gt=0)] = 120  # superset of dwell segments offered to the MILP
+    strategy: str = "column_generation"  # or "milp" (one IPIP selection MILP over the superset, no-good cuts)
+    max_candidates: Annotated[int, Field(gt=0)] = 200  # superset of dwell segments
+    layers: Annotated[int, Field(ge=1, le=6)] = 3  # superset layers under the marked triangles (1 = the seed's)
     max_channels: Annotated[int, Field(gt=0)] = 16  # channel budget
-    max_points: Annotated[int, Field(gt=0)] = 400  # dose points per structure in the MILP (subsampled)
+    max_points: Annotated[int, Field(gt=0)] = 1000  # dose points per structure while selecting (subsampled)
+    price_top: Annotated[int, Field(gt=0)] = 4  # column generation: best-priced candidates evaluated per round
+    min_gain_percent: NonNegFloat = 0.1  # ... a channel is added only if it lifts V100 (pooled) by this much
     time_limit_s: PosFloat = 30.0  # per MILP solve
     mip_gap: Annotated[float, Field(ge=0, lt=1)] = 1e-3
     max_iterations: Annotated[int, Field(gt=0)] = 4  # joint loop: MILP -> channels -> no-good cuts
     precheck_iterations: Annotated[int, Field(gt=0)] = 400  # quick obstacle-free RRT: reachable at all?
     refine: bool = True  # CasADi refinement of all channels (joint, sequential fallback)
-    v150_max_percent: Annotated[float, Field(gt=0, le=100)] | None = None  # optional hot-spot cap in the MILP
+
+    @field_validator("strategy")
+    @classmethod
+    def _strategy(cls, v: str) -> str:
+        if v not in ("column_generation", "milp"):
+            raise ValueError("expected 'column_generation' or 'milp'")
+        return v
 
 
 class BaselinesSpec(_Block):

@@ -9,12 +9,13 @@ like with like.
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import igl
 import numpy as np
 
-from . import selection
+from . import dvlp, selection
 from .dose import dose_rate_matrix
 from .dose.dvh import coin, cumulative_dvh, oar_metrics, target_metrics
 from .evaluate import grid_points_in_mesh
@@ -110,17 +111,36 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[dict, li
         times = res.dwell_times_s
         opt = {"name": "lp", "solver": res.solver, "status": res.status,
                "objective": _num(res.objective), "time_s": res.solve_time_s, "message": res.message}
+    elif spec.dose_volume_method == "lp_sequence":
+        v150 = None if spec.v150_max_percent is None else spec.v150_max_percent / 100.0
+        prob = dvlp.DVProblem.from_structures([s for s in structs if s.kind == "target"],
+                                              [s for s in structs if s.kind == "oar"],
+                                              max_dwell_time_s=spec.max_dwell_time_s, v150_max_fraction=v150)
+        t0 = time.perf_counter()
+        res = dvlp.solve_dose_volume_lp(prob, rounds=spec.lp_rounds, polish=spec.lp_polish)
+        times = res.dwell_times_s if res.status == "optimal" else None
+        opt = {"name": "dose_volume", "method": "lp_sequence", "solver": "HIGHS (scipy linprog)",
+               "status": ("feasible" if res.feasible else "infeasible") if res.status == "optimal" else res.status,
+               "objective": _num(res.objective), "rounds": res.rounds, "v150_max_percent": spec.v150_max_percent,
+               "time_s": time.perf_counter() - t0,
+               "message": "heuristic: a feasible point of the dose-volume model (hard D2cc, V150 cap), no bound"}
     else:
         tg = [selection.subsample_structure(s, spec.max_optimization_points, seed=case.planner.seed)
               for s in structs if s.kind == "target"]
         og = [selection.subsample_structure(s, spec.max_optimization_points, seed=case.planner.seed)
               for s in structs if s.kind == "oar"]
         segs = [np.arange(offsets[k], offsets[k + 1]) for k in range(len(pos)) if offsets[k + 1] > offsets[k]]
+        v150 = None if spec.v150_max_percent is None else spec.v150_max_percent / 100.0
+        # the LP sequence on the same points is the MIP start: the MILP can only improve on it
+        start = dvlp.solve_dose_volume_lp(dvlp.DVProblem.from_structures(
+            tg, og, max_dwell_time_s=spec.max_dwell_time_s, v150_max_fraction=v150), rounds=spec.lp_rounds,
+            polish=spec.lp_polish)
         res = selection.optimize_dwell_times_dv(tg, og, max_dwell_time_s=spec.max_dwell_time_s, segments=segs,
-                                                solver="HIGHS",
+                                                v150_max_fraction=v150, solver="HIGHS",
+                                                warm_start_dwell_times_s=np.asarray(start.dwell_times_s),
                                                 options=selection.SelectionOptions(time_limit_s=spec.time_limit_s))
         times = res.dwell_times_s
-        opt = {"name": "dose_volume", "solver": res.solver, "status": res.status,
+        opt = {"name": "dose_volume", "method": "milp", "solver": res.solver, "status": res.status,
                "objective": _num(res.objective), "bound": _num(res.bound), "gap": _num(res.gap),
                "time_s": res.solve_time_s, "message": res.message}
     base["optimizer"] = opt

@@ -100,7 +100,15 @@ def summary_markdown(plan: dict) -> str:
     for n in plan.get("notes", []):
         lines.append(f"- {n}")
     sel = plan.get("selection")
-    if sel:
+    if sel and sel.get("strategy") == "column_generation":
+        lines.append(f"- selection (column generation): {sel.get('seed_channels')} seed channels, "
+                     f"{len(sel.get('added_segments', []))} added ({sel.get('status')}); {sel.get('reachable')} "
+                     f"reachable candidates; selection V100 {sel.get('objective_start', 0):.4f} -> "
+                     f"{sel.get('objective', 0):.4f} on {sel.get('dose_points_per_structure')} points per structure")
+        for it in sel.get("iterations", []):
+            lines.append(f"  - iteration {it['iteration']}: {it['fitting_candidates']} candidates fit, accepted "
+                         f"{it.get('accepted')}, no-good cuts {it.get('no_good_cuts', [])}")
+    elif sel:
         lines.append(f"- selection: {sel.get('reachable')} of {sel.get('candidates')} candidate segments reachable; "
                      f"MILP {sel.get('status')} (objective {sel.get('objective')}, bound {sel.get('bound')}, "
                      f"gap {sel.get('gap')}), {len(sel.get('iterations', []))} iteration(s)")

@@ -1,17 +1,25 @@
 """Joint dose-and-channel optimization (``--method optimized``): what the seed names as future work.
 
-1. Candidates: a superset of the seed's dwell segments (:func:`generate_superset`), each checked for
-   reachability by a quick obstacle-free arc-RRT (``selection.precheck_iterations``), both orientations; the
-   hopeless never enter the model.
-2. Selection: the IPIP-style dose-volume MILP of :func:`jointopt.selection.select_segments` over the
-   candidates' dose-rate column blocks (V100 maximized, hard D2cc limits, pairwise conflicts between
-   candidates closer than ``diameter + wall``, a channel budget and the entry-zone capacity).
-3. The joint loop: plan channels for the selected segments (arc-RRT, most distant first, reserving the other
-   selected segments); a segment whose channel is not found gets a no-good cut (forbidden) and the MILP is
-   solved again, warm-started from the channels found; until every selected segment has a channel or
-   ``selection.max_iterations``.
-4. Refinement: CasADi/IPOPT of all channels together (:mod:`jointopt.refine`), sequential as the fallback; a
-   refined channel that fails verification is replaced by its RRT path.
+Default strategy, ``selection.strategy: column_generation`` (channels are added to the seed's layout while
+the dose-volume model says they pay):
+
+1. The seed's layout: :func:`plan_layout` on the seed's segments, exactly as ``--method rrt`` (same seed, same
+   channels). Everything after this only adds, so no dwell position of the seed's plan is lost: the coverage
+   radii cannot get worse, and the seed's dwell times stay feasible for the same dose-volume model.
+2. Candidates: a superset of segments over the marked region in several layers
+   (:func:`generate_superset`, ``selection.layers``), each checked for reachability by a quick obstacle-free
+   arc-RRT; the hopeless never enter.
+3. Column generation over channels: the dose-volume model (V100 maximized, hard D2cc, V150 cap, on
+   ``selection.max_points`` points per structure) is solved by the LP sequence of :mod:`jointopt.dvlp`; its
+   duals price every candidate that still fits beside the channels placed (reduced cost x T_max per dwell);
+   the ``selection.price_top`` best are re-solved with their columns added, and the best of them that lifts
+   the pooled V100 by at least ``selection.min_gain_percent`` gets an arc-RRT channel planned around the
+   placed ones. A candidate whose channel is not found gets a no-good cut. Until nothing pays, the budget
+   (``max_channels``, entry capacity) is used up, or no candidate fits.
+4. Refinement (pipeline): CasADi/IPOPT of the channels (:mod:`jointopt.refine`).
+
+``selection.strategy: milp`` keeps the first version: one IPIP selection MILP over the whole superset
+(:func:`jointopt.selection.select_segments`), channels for the selected segments, no-good cuts, again.
 The final dwell times come from the pipeline's dose stage, the same optimizer as every other method.
 """
 from __future__ import annotations
@@ -23,6 +31,7 @@ import numpy as np
 from . import selection
 from .candidates import generate_superset
 from .dose import dose_rate_matrix
+from . import dvlp
 from .dosimetry import dose_points
 from .geometry import segment_segment_distance
 from .planning import ChannelObstacles
@@ -66,13 +75,21 @@ def precheck(case, env, segments, *, seed: int) -> tuple[list, list[str]]:
 
 
 def plan_optimized(case, env, base_candidates, *, seed: int, progress=None) -> tuple[Layout, dict]:
-    """Joint selection and channel planning. Returns the layout (channels refined when enabled) and a record of
+    """Joint selection and channel planning (``selection.strategy``). Returns the layout (channels refined by
+    the pipeline afterwards) and a record of the run for plan.json (``selection``)."""
+    if case.spec.selection.strategy == "milp":
+        return _plan_milp(case, env, base_candidates, seed=seed, progress=progress)
+    return _plan_column_generation(case, env, base_candidates, seed=seed, progress=progress)
+
+
+def _plan_milp(case, env, base_candidates, *, seed: int, progress=None) -> tuple[Layout, dict]:
+    """Joint selection and channel planning by one MILP. Returns the layout (channels refined when enabled) and a record of
     the run for plan.json (``selection``: per-iteration log, solver status, objective, bound, gap)."""
     sel = case.spec.selection
     dspec = case.spec.dose
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    superset = generate_superset(case, env, base_candidates, max_candidates=sel.max_candidates)
+    superset = generate_superset(case, env, base_candidates, max_candidates=sel.max_candidates, layers=1)
     timings["superset"] = time.perf_counter() - t0
     cands, log = precheck(case, env, superset, seed=seed)
     timings["precheck"] = time.perf_counter() - t0 - timings["superset"]
@@ -116,7 +133,7 @@ def plan_optimized(case, env, base_candidates, *, seed: int, progress=None) -> t
         res = selection.select_segments(
             targets, oars, blocks, max_dwell_time_s=dspec.max_dwell_time_s, conflicts=conflicts,
             max_channels=sel.max_channels, entry_capacity=cap,
-            v150_max_fraction=None if sel.v150_max_percent is None else sel.v150_max_percent / 100,
+            v150_max_fraction=None if dspec.v150_max_percent is None else dspec.v150_max_percent / 100,
             forbidden_segments=sorted(forbidden), warm_start=warm, solver="HIGHS", options=opts)
         entry = {"iteration": it, "status": res.status, "objective": _num(res.objective), "bound": _num(res.bound),
                  "gap": _num(res.gap), "solve_time_s": res.solve_time_s,
@@ -150,6 +167,152 @@ def plan_optimized(case, env, base_candidates, *, seed: int, progress=None) -> t
                    "gap": _num(res.gap), "solver": res.solver, "n_binaries": int(res.n_binaries),
                    "time_s": time.perf_counter() - t0})
     return layout, record
+
+
+def _plan_column_generation(case, env, base_candidates, *, seed: int, progress=None) -> tuple[Layout, dict]:
+    sel = case.spec.selection
+    dspec = case.spec.dose
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    base = plan_layout(case, env, base_candidates.segments, seed=seed, method="optimized",
+                       reserve_segments=case.planner.reserve_segments)
+    timings["seed_layout"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    superset = generate_superset(case, env, base_candidates, max_candidates=sel.max_candidates, layers=sel.layers,
+                                 rng=np.random.default_rng([seed, 3]))
+    n_base = len(base_candidates.segments)
+    fresh = [s for s in superset if s.id >= n_base]  # the seed's own segments were tried in step 1
+    cands, log = precheck(case, env, fresh, seed=seed)
+    timings["superset_precheck"] = time.perf_counter() - t1
+    channels = list(base.channels)
+    cap = min(sel.max_channels, entry_capacity(case.entry.radius_mm, case.channel.separation_mm))
+    record: dict = {"strategy": "column_generation", "seed_channels": len(channels), "candidates": len(superset),
+                    "reachable": len(cands), "layers": sel.layers, "entry_capacity": cap, "iterations": [],
+                    "log": log, "timings_s": timings, "v150_max_percent": dspec.v150_max_percent,
+                    "dose_points_per_structure": sel.max_points}
+    t1 = time.perf_counter()
+    dp = dose_points(case)
+    rng = np.random.default_rng([seed, 4])
+    pts, vols, kinds, lims = [], [], [], []
+    for name, kind, p, vox in zip(dp.names, dp.kinds, dp.points_mm, dp.voxel_cm3):
+        idx = np.sort(rng.choice(len(p), size=min(sel.max_points, len(p)), replace=False)) if len(p) else np.zeros(0, int)
+        pts.append(p[idx])
+        vols.append(np.full(len(idx), vox * len(p) / max(1, len(idx))))
+        kinds.append(kind)
+        lims.append(next(t.prescription_gy for t in case.targets if t.name == name) if kind == "target"
+                    else next(o.d2cc_limit_gy for o in case.oars if o.name == name))
+    src, sk = case.dwell.source, case.dwell.air_kerma_strength_U
+
+    def rates(P, D):
+        return [dose_rate_matrix(p, P, D, source=src, air_kerma_strength_U=sk) for p in pts]
+
+    def columns(chs):
+        if not chs:
+            return [np.zeros((len(p), 0)) for p in pts]
+        return rates(np.vstack([c.dwell_positions_mm for c in chs]), np.vstack([c.dwell_directions for c in chs]))
+
+    it_t = [k for k in range(len(kinds)) if kinds[k] == "target"]
+    it_o = [k for k in range(len(kinds)) if kinds[k] == "oar"]
+
+    def problem(cols):
+        return dvlp.DVProblem(tuple(cols[k] for k in it_t), tuple(vols[k] for k in it_t),
+                              tuple(lims[k] for k in it_t), tuple(cols[k] for k in it_o),
+                              tuple(vols[k] for k in it_o), tuple(lims[k] for k in it_o),
+                              tuple(2.0 for _ in it_o), dspec.max_dwell_time_s,
+                              None if dspec.v150_max_percent is None else dspec.v150_max_percent / 100.0)
+
+    cur = columns(channels)
+    cand_cols = [rates(c.dwell_positions_mm, np.repeat(c.direction[None], len(c.dwell_positions_mm), 0))
+                 for c in cands]
+    timings["dose_matrices"] = time.perf_counter() - t1
+    opts = RRTOptions.from_planner_spec(case.planner)
+    space = ArcSpace(case.channel.min_bend_radius_mm)
+    sep = case.channel.separation_mm
+    placed = ChannelObstacles(spacing_mm=0.25)
+    for c in channels:
+        placed.add_polyline(c.axis_mm)
+    used: set[int] = set()
+    results = list(base.plan_results)
+    added: list = []
+    status = "no_candidates" if not cands else "converged"
+    t1 = time.perf_counter()
+    prob = problem(cur)
+    lp = dvlp.solve_dose_volume_lp(prob, rounds=dspec.lp_rounds)
+    record["objective_start"] = lp.objective
+    record["v100_start"] = [float(x) for x in lp.v100_fraction]
+    for it in range(sel.max_channels):
+        if len(channels) >= cap:
+            status = "budget"
+            break
+        fits = [i for i, c in enumerate(cands) if i not in used
+                and placed.min_distance(np.linspace(c.start_mm, c.tip_mm, 24), upper_bound_mm=sep + 1).min() >= sep]
+        entry = {"iteration": it, "objective": lp.objective, "v100": [float(x) for x in lp.v100_fraction],
+                 "fitting_candidates": len(fits)}
+        if not fits:
+            record["iterations"].append(entry)
+            status = "no_room" if cands else status
+            break
+        T = prob.max_dwell_time_s
+        priced = []
+        for i in fits:
+            rc = dvlp.reduced_costs(prob, lp, [cand_cols[i][k] for k in it_t], [cand_cols[i][k] for k in it_o])
+            priced.append((float(T * np.maximum(0.0, -rc).sum()), i))
+        priced.sort(key=lambda g: (-g[0], cands[g[1]].id))
+        trials = []
+        for g, i in priced[: sel.price_top]:
+            if g <= 0:
+                break
+            p2 = prob.with_columns([cand_cols[i][k] for k in it_t], [cand_cols[i][k] for k in it_o])
+            r2 = dvlp.solve_dose_volume_lp(p2, rounds=dspec.lp_rounds)
+            trials.append((r2.objective - lp.objective, i, p2, r2, g))
+        trials.sort(key=lambda x: (-x[0], cands[x[1]].id))
+        entry["priced"] = [{"candidate": int(cands[i].id), "priced_gain": g, "gain": gain}
+                           for gain, i, _, _, g in trials]
+        entry["no_good_cuts"] = []
+        accepted = None
+        for gain, i, p2, r2, _ in trials:
+            if gain < sel.min_gain_percent / 100.0:
+                break
+            res = _plan_one(case, env, placed, space, opts, cands[i], seed, len(channels))
+            used.add(i)
+            if res.status.solved:
+                accepted = (i, p2, r2, res)
+                break
+            entry["no_good_cuts"].append(int(cands[i].id))
+        if accepted is None:
+            entry["accepted"] = None
+            record["iterations"].append(entry)
+            break
+        i, prob, lp, res = accepted
+        channels.append(res.channel)
+        added.append(cands[i])
+        results.append(res)
+        placed.add_polyline(res.channel.axis_mm)
+        entry["accepted"] = int(cands[i].id)
+        entry["objective_after"] = lp.objective
+        record["iterations"].append(entry)
+        if progress:
+            progress(it, entry)
+    timings["column_generation"] = time.perf_counter() - t1
+    record.update({"status": status, "objective": lp.objective, "v100": [float(x) for x in lp.v100_fraction],
+                   "added_segments": [int(s.id) for s in added], "time_s": time.perf_counter() - t0})
+    layout = Layout("optimized", tuple(channels), base.unreached, tuple(base.segments) + tuple(added),
+                    tuple(results), notes=tuple(log))
+    return layout, record
+
+
+def _plan_one(case, env, placed, space, opts, segment, seed: int, channel_id: int):
+    """Arc-RRT for one added segment around the placed channels (the other orientation if needed)."""
+    rrt = ArcRRT(space, env.checker(placed.copy_with(None), opts.check_spacing_mm), case.entry,
+                 max_entry_angle_deg=case.channel.max_entry_angle_deg, separation_mm=case.channel.separation_mm,
+                 options=opts)
+    rng = np.random.default_rng([seed, 11, segment.id])
+    res = rrt.plan(segment, rng, channel_id=channel_id)
+    if not res.status.solved and case.planner.try_reversed:
+        res2 = rrt.plan(segment.reversed(), rng, channel_id=channel_id)
+        if res2.status.solved:
+            res = res2
+    return res
 
 
 def _conflicts(cands, separation_mm: float) -> list[tuple[int, int]]:

@@ -1,0 +1,323 @@
+"""A sequence of LPs for the IPIP dose-volume model, and LP pricing of new dwell columns.
+
+The dose-volume model (:func:`jointopt.selection.optimize_dwell_times_dv`) maximizes V100 subject to hard
+D2cc limits and an optional V150 cap. Its indicator MILP is hard for HiGHS once the V150 cap binds (measured
+on gyn1, 9 channels, 3000 points per structure: 64 % gap after 60 s, top-tumour V100 56 % with the cap at
+60 % not even reached). This module finds a good feasible point with a few LPs instead, which the MILP then
+takes as its start (so the MILP can only improve on it):
+
+1. a soft LP (underdose, hot-spot excess and OAR excess penalized) says which points are likely to be hot;
+2. each OAR's hottest points up to its allowance (2 cm^3 for D2cc) and each target's hottest points up to the
+   V150 cap are released; every other OAR point must stay <= its limit and every other target point <=
+   1.5 x prescription (hard);
+3. the hard LP maximizes the coverage surrogate sum(min(1, d_j / p_j)); covered points then become hard
+   (d_j >= p_j) and the released sets are rebuilt around the new hot points, and the LP is solved again, for
+   a few rounds. Every round's point is feasible for the true constraints, and the best true V100 is kept.
+
+The final LP's duals price a column that is not in the model (a dwell position of a candidate channel): its
+reduced cost says how much the surrogate would gain per second of dwell time there. The joint planner uses it
+to pick which channel to add next (column generation over channels).
+
+All dose rates are Gy/s at the dose points; the points carry volumes (cm^3), as in :mod:`jointopt.selection`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linprog
+
+from .geometry import frozen
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DVProblem:
+    """Dense data of one dose-volume problem (targets then OARs, stacked)."""
+
+    target_rates: tuple[np.ndarray, ...]  # (m_k, n) Gy/s per target
+    target_volumes_cm3: tuple[np.ndarray, ...]
+    prescription_gy: tuple[float, ...]
+    oar_rates: tuple[np.ndarray, ...]
+    oar_volumes_cm3: tuple[np.ndarray, ...]
+    limit_gy: tuple[float, ...]
+    allowance_cm3: tuple[float, ...]
+    max_dwell_time_s: float
+    v150_max_fraction: float | None = None
+    v150_factor: float = 1.5
+    margin: float = 1e-6  # relative margin on every threshold, as the MILP's threshold_margin
+    #: how the LP surrogate weighs target points: "volume" (pooled V100) or "mean" (each target's V100 counts
+    #: equally, so a small target is not traded for a large one)
+    weighting: str = "mean"
+
+    def point_weights(self, k: int) -> np.ndarray:
+        vol = self.target_volumes_cm3[k]
+        if self.weighting == "mean":
+            return vol / max(float(vol.sum()), 1e-300) / len(self.target_volumes_cm3)
+        return vol / sum(float(v.sum()) for v in self.target_volumes_cm3)
+
+    @property
+    def n_dwells(self) -> int:
+        for a in self.target_rates + self.oar_rates:
+            return int(a.shape[1])
+        return 0
+
+    @classmethod
+    def from_structures(cls, targets, oars, *, max_dwell_time_s, v150_max_fraction=None, v150_factor=1.5,
+                        margin=1e-6) -> "DVProblem":
+        """From :class:`jointopt.selection.Structure` lists."""
+        return cls(tuple(np.asarray(s.dose_rate_gy_per_s, float) for s in targets),
+                   tuple(np.asarray(s.point_volumes_cm3, float) for s in targets),
+                   tuple(float(s.prescription_gy) for s in targets),
+                   tuple(np.asarray(s.dose_rate_gy_per_s, float) for s in oars),
+                   tuple(np.asarray(s.point_volumes_cm3, float) for s in oars),
+                   tuple(float(s.limit_gy) for s in oars), tuple(float(s.allowance_cm3) for s in oars),
+                   float(max_dwell_time_s), v150_max_fraction, float(v150_factor), float(margin))
+
+    def with_columns(self, target_rates, oar_rates) -> "DVProblem":
+        """The same problem with extra dwell columns appended (rates at the same points)."""
+        return DVProblem(tuple(np.hstack([a, b]) for a, b in zip(self.target_rates, target_rates)),
+                         self.target_volumes_cm3, self.prescription_gy,
+                         tuple(np.hstack([a, b]) for a, b in zip(self.oar_rates, oar_rates)),
+                         self.oar_volumes_cm3, self.limit_gy, self.allowance_cm3, self.max_dwell_time_s,
+                         self.v150_max_fraction, self.v150_factor, self.margin, self.weighting)
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class DVLPResult:
+    dwell_times_s: np.ndarray
+    objective: float  # V100 fraction over the targets (mean or pooled, per the problem's ``weighting``)
+    v100_fraction: np.ndarray  # per target
+    feasible: bool  # D2cc and V150 hold exactly at the returned times
+    rounds: int
+    #: duals of the last hard LP (<= 0, scipy's sign), per stacked row group, for pricing
+    duals: dict
+    status: str  # "optimal", or the LP's failure
+
+
+def _hot_release(dose, vol, threshold, cap_cm3):
+    """Indices of the hottest points whose total volume fits in ``cap_cm3`` (released from the hard cap)."""
+    order = np.argsort(-dose, kind="stable")
+    keep = np.cumsum(vol[order]) <= cap_cm3 * (1 + 1e-12)
+    return order[keep]
+
+
+def evaluate(problem: DVProblem, t: np.ndarray) -> tuple[float, np.ndarray, bool]:
+    """True objective (mean or pooled V100 fraction, per ``weighting``), V100 per target and feasibility of
+    ``t`` (exact thresholds)."""
+    m = problem.margin
+    cov = []
+    vtot = 0.0
+    vcov = 0.0
+    ok = True
+    for A, vol, p in zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy):
+        d = A @ t
+        c = float(vol[d >= p * (1 + m) * (1 - 1e-12)].sum())
+        cov.append(c / max(vol.sum(), 1e-300))
+        vtot += float(vol.sum())
+        vcov += c
+        if problem.v150_max_fraction is not None:
+            hot = float(vol[d > problem.v150_factor * p * (1 - m)].sum())
+            ok &= hot <= problem.v150_max_fraction * vol.sum() * (1 + 1e-9)
+    for B, vol, lim, alw in zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy, problem.allowance_cm3):
+        over = float(vol[B @ t > lim * (1 - m)].sum())
+        ok &= over <= alw * (1 + 1e-9)
+    ok &= bool(np.all(t >= -1e-9) and np.all(t <= problem.max_dwell_time_s * (1 + 1e-9)))
+    obj = float(np.mean(cov)) if problem.weighting == "mean" and cov else vcov / max(vtot, 1e-300)
+    return obj, np.array(cov), bool(ok)
+
+
+def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = 6, epsilon_time: float = 1e-5,
+                         polish: float = 0.0) -> DVLPResult:
+    """Feasible dwell times for the dose-volume model by the LP sequence described in the module docstring."""
+    n = problem.n_dwells
+    T = problem.max_dwell_time_s
+    if n == 0:
+        return DVLPResult(frozen(np.zeros(0)), 0.0, np.zeros(len(problem.target_rates)), True, 0, {}, "optimal")
+    t_soft = _soft_lp(problem, epsilon_time)
+    best_t = np.zeros(n)
+    best = evaluate(problem, best_t)
+    duals: dict = {}
+    status = "optimal"
+    t_ref = t_soft if t_soft is not None else np.zeros(n)
+    hard_cover = [np.zeros(len(v), bool) for v in problem.target_volumes_cm3]
+    done = 0
+    for r in range(rounds):
+        out = _hard_lp(problem, t_ref, hard_cover, epsilon_time)
+        done = r + 1
+        if out is None:
+            status = "lp_failed" if r == 0 else status
+            break
+        t, duals_r = out
+        t = np.clip(t, 0.0, T)
+        val = evaluate(problem, t)
+        if not val[2]:  # numerical slack broke a threshold: scale back until it holds
+            t = _scale_feasible(problem, t)
+            val = evaluate(problem, t)
+        improved = val[2] and val[0] > best[0] + 1e-9
+        if improved or not duals:
+            duals = duals_r
+        if improved:
+            best_t, best = t, val
+        else:
+            if r > 0:
+                break
+        t_ref = best_t
+        m = problem.margin
+        hard_cover = [(A @ best_t) >= p * (1 + m) for A, p in zip(problem.target_rates, problem.prescription_gy)]
+    if polish > 0 and best[0] > 0:
+        out = _hard_lp(problem, best_t, hard_cover, epsilon_time, escalate=polish)
+        if out is not None:
+            t = np.clip(out[0], 0.0, T)
+            val = evaluate(problem, t)
+            if val[2] and val[0] >= best[0] - 1e-12 and np.all(val[1] >= best[1] - 1e-12):
+                best_t, best = t, val
+    return DVLPResult(frozen(best_t), float(best[0]), frozen(best[1]), bool(best[2]), done, duals, status)
+
+
+def _scale_feasible(problem: DVProblem, t: np.ndarray) -> np.ndarray:
+    lo, hi = 0.0, 1.0
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if evaluate(problem, mid * t)[2] else (lo, mid)
+    return lo * t
+
+
+def _soft_lp(problem: DVProblem, epsilon_time: float):
+    """Penalties: underdose (volume-weighted, per target volume), 1.5 p excess, OAR excess (x5)."""
+    n = problem.n_dwells
+    T = problem.max_dwell_time_s
+    vt = sum(float(v.sum()) for v in problem.target_volumes_cm3)
+    blocks_A, rhs, cost = [], [], []
+    nv = 0
+    specs, specs_t = [], []
+    for A, vol, p in zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy):
+        specs.append(("under", A, problem.point_weights(len(specs_t)), p))
+        specs_t.append(None)
+        if problem.v150_max_fraction is not None:
+            specs.append(("hot", A, vol / vt, problem.v150_factor * p))
+    for B, vol, lim in zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy):
+        specs.append(("oar", B, vol / vt, lim))
+    rows = []
+    for kind, A, vol, thr in specs:
+        m = A.shape[0]
+        # under: thr - A t <= e ; hot / oar: A t - thr <= e
+        sign = -1.0 if kind == "under" else 1.0
+        w = {"under": 1.0, "hot": 0.5, "oar": 5.0}[kind] * vol / thr
+        rows.append((sign * A, nv, m, -sign * thr))
+        cost.append(w)
+        nv += m
+    import scipy.sparse as sp
+
+    Aub = []
+    for Ablk, off, m, b in rows:
+        E = sp.csr_matrix((-np.ones(m), (np.arange(m), off + np.arange(m))), shape=(m, nv))
+        Aub.append(sp.hstack([sp.csr_matrix(Ablk), E]))
+        rhs.append(np.full(m, b))
+    c = np.concatenate([np.full(n, epsilon_time / T)] + cost)
+    res = linprog(c, A_ub=sp.vstack(Aub).tocsr(), b_ub=np.concatenate(rhs),
+                  bounds=[(0, T)] * n + [(0, None)] * nv, method="highs")
+    return res.x[:n] if res.status == 0 else None
+
+
+def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: float, escalate: float = 0.0):
+    """The hard LP around the released sets of ``t_ref``. Returns ``(t, duals)`` or None. ``escalate > 0``
+    counts every target point's dose up to ``(1 + escalate) p`` (the polish: covered points stay covered and
+    their dose rises, which lifts D90)."""
+    import scipy.sparse as sp
+
+    n = problem.n_dwells
+    T = problem.max_dwell_time_s
+    mg = problem.margin
+    vt = sum(float(v.sum()) for v in problem.target_volumes_cm3)
+    A_rows, b_rows, groups = [], [], []
+    s_cols = []  # (target k, point indices) of the surrogate variables
+    s_off = n
+    cover_idx = []
+    for k, (A, vol, p) in enumerate(zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy)):
+        pk = p * (1 + mg)
+        hard = hard_cover[k]
+        soft = np.flatnonzero((~hard | (escalate > 0)) & (vol > 0))
+        if hard.any():  # covered stays covered: -A t <= -p
+            A_rows.append(sp.hstack([sp.csr_matrix(-A[hard]), sp.csr_matrix((int(hard.sum()), 0))]))
+            b_rows.append(np.full(int(hard.sum()), -pk))
+            groups.append(("keep", k, np.flatnonzero(hard)))
+        cover_idx.append((k, soft))
+        s_cols.append(soft.size)
+    n_s = int(sum(s_cols))
+    # pad the "keep" blocks to the full width now that n_s is known
+    A_rows = [sp.hstack([blk, sp.csr_matrix((blk.shape[0], n + n_s - blk.shape[1]))]) for blk in A_rows]
+    c = np.zeros(n + n_s)
+    c[:n] = epsilon_time / T
+    off = n
+    for (k, soft) in cover_idx:
+        A = problem.target_rates[k]
+        vol = problem.target_volumes_cm3[k]
+        pk = problem.prescription_gy[k] * (1 + mg)
+        m = soft.size
+        if m == 0:
+            continue
+        # p s_j - A_j t <= 0
+        S = sp.csr_matrix((np.full(m, pk), (np.arange(m), off + np.arange(m))), shape=(m, n + n_s))
+        A_rows.append(sp.hstack([sp.csr_matrix(-A[soft]), sp.csr_matrix((m, n_s))]) + S)
+        b_rows.append(np.zeros(m))
+        groups.append(("cover", k, soft))
+        c[off:off + m] = -problem.point_weights(k)[soft]
+        off += m
+    if problem.v150_max_fraction is not None:
+        for k, (A, vol, p) in enumerate(zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy)):
+            h = problem.v150_factor * p * (1 - mg)
+            free = np.zeros(len(vol), bool)
+            free[_hot_release(A @ t_ref, vol, h, problem.v150_max_fraction * vol.sum())] = True
+            rows = np.flatnonzero(~free & (A.sum(axis=1) * T > h))
+            if rows.size:
+                A_rows.append(sp.hstack([sp.csr_matrix(A[rows]), sp.csr_matrix((rows.size, n_s))]))
+                b_rows.append(np.full(rows.size, h))
+                groups.append(("hot", k, rows))
+    for k, (B, vol, lim, alw) in enumerate(zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy,
+                                               problem.allowance_cm3)):
+        L = lim * (1 - mg)
+        free = np.zeros(len(vol), bool)
+        free[_hot_release(B @ t_ref, vol, L, alw)] = True
+        rows = np.flatnonzero(~free & (B.sum(axis=1) * T > L))
+        if rows.size:
+            A_rows.append(sp.hstack([sp.csr_matrix(B[rows]), sp.csr_matrix((rows.size, n_s))]))
+            b_rows.append(np.full(rows.size, L))
+            groups.append(("oar", k, rows))
+    if not A_rows:
+        return np.full(n, T), {}
+    Aub = sp.vstack(A_rows).tocsr()
+    bub = np.concatenate(b_rows)
+    res = linprog(c, A_ub=Aub, b_ub=bub, bounds=[(0, T)] * n + [(0, 1 + escalate)] * n_s, method="highs")
+    if res.status != 0 or res.x is None:
+        # the "keep" rows may have become infeasible through the released sets: drop them once
+        if any(g[0] == "keep" for g in groups) and escalate == 0:
+            return _hard_lp(problem, t_ref, [np.zeros_like(h) for h in hard_cover], epsilon_time)
+        return None
+    y = np.asarray(res.ineqlin.marginals)
+    duals, pos = {}, 0
+    for kind, k, idx in groups:
+        duals.setdefault(kind, []).append((k, idx, y[pos:pos + idx.size]))
+        pos += idx.size
+    return res.x[:n], duals
+
+
+def reduced_costs(problem: DVProblem, result: DVLPResult, target_rates, oar_rates,
+                  epsilon_time: float = 1e-5) -> np.ndarray:
+    """Reduced cost (objective units per second) of new columns with the given dose rates at the problem's
+    points (``target_rates[k]``: (m_k, n_new), ``oar_rates[k]``: (m_o, n_new)). Negative = the surrogate
+    coverage grows when the column gets dwell time; ``-T * min(0, rc)`` is the first-order gain."""
+    n_new = None
+    for a in list(target_rates) + list(oar_rates):
+        n_new = a.shape[1]
+        break
+    rc = np.full(n_new or 0, epsilon_time / problem.max_dwell_time_s)
+    for kind, items in result.duals.items():
+        for k, idx, y in items:
+            if kind in ("keep", "cover"):
+                a = -np.asarray(target_rates[k])[idx]  # rows are -A t (+ p s) <= b
+            elif kind == "hot":
+                a = np.asarray(target_rates[k])[idx]
+            else:
+                a = np.asarray(oar_rates[k])[idx]
+            rc -= y @ a
+    return rc

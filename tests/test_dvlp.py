@@ -1,0 +1,83 @@
+"""The LP sequence for the dose-volume model (jointopt.dvlp): analytic optima, feasibility, pricing."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jointopt import dvlp
+
+
+def _problem(tA, oA, *, rx=7.0, lim=4.0, allow=0.0, T=60.0, v150=None, weighting="mean"):
+    tA = [np.asarray(a, float) for a in tA]
+    oA = [np.asarray(a, float) for a in oA]
+    return dvlp.DVProblem(tuple(tA), tuple(np.ones(len(a)) for a in tA), tuple(rx for _ in tA), tuple(oA),
+                          tuple(np.ones(len(a)) for a in oA), tuple(lim for _ in oA), tuple(allow for _ in oA),
+                          T, v150, 1.5, 1e-6, weighting)
+
+
+def test_single_point_is_covered_with_the_prescription_dose():
+    p = _problem([[[0.5]]], [])
+    r = dvlp.solve_dose_volume_lp(p)
+    assert r.feasible and r.objective == pytest.approx(1.0)
+    assert 0.5 * r.dwell_times_s[0] >= 7.0  # covered
+    assert r.dwell_times_s[0] <= 60.0
+
+
+def test_oar_limit_decides_which_points_can_be_covered():
+    # two target points, two dwells; dwell 0 covers point 0 but hits the OAR, dwell 1 covers point 1 only
+    tA = [[[1.0, 0.0], [0.0, 1.0]]]
+    oA = [[[1.0, 0.0]]]  # 7 Gy at the OAR if point 0 is covered, limit 4 Gy, no allowance
+    r = dvlp.solve_dose_volume_lp(_problem(tA, oA))
+    assert r.feasible
+    assert r.v100_fraction[0] == pytest.approx(0.5)  # the known optimum: only point 1
+    assert float((np.asarray(oA[0]) @ r.dwell_times_s)[0]) <= 4.0 + 1e-6
+    # with a 1 cm^3 allowance the OAR point may exceed: both covered
+    r2 = dvlp.solve_dose_volume_lp(_problem(tA, oA, allow=1.0))
+    assert r2.v100_fraction[0] == pytest.approx(1.0)
+
+
+def test_v150_cap_is_respected():
+    # one dwell, points at decreasing dose rate: covering all would make the near ones hot
+    rates = np.array([[4.0], [2.0], [1.2], [1.0]]) / 10
+    p = _problem([rates], [], v150=0.25)
+    r = dvlp.solve_dose_volume_lp(p)
+    d = rates[:, 0] * r.dwell_times_s[0]
+    assert r.feasible
+    assert (d > 1.5 * 7.0).sum() <= 1  # at most 25 % of 4 equal-volume points hot
+    assert r.v100_fraction[0] == pytest.approx(0.5)  # optimum: t in [35, 52.5] s covers 2 of 4 with 1 hot
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_random_problems_give_feasible_points(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 8))
+    tA = [rng.random((30, n)) * 0.3, rng.random((20, n)) * 0.2]
+    oA = [rng.random((25, n)) * 0.2]
+    p = _problem(tA, oA, lim=5.0, allow=3.0, v150=0.5)
+    r = dvlp.solve_dose_volume_lp(p, polish=0.5)
+    obj, cov, ok = dvlp.evaluate(p, np.asarray(r.dwell_times_s))
+    assert ok and r.feasible
+    assert obj == pytest.approx(r.objective)
+    assert np.all(np.asarray(r.dwell_times_s) >= 0) and np.all(np.asarray(r.dwell_times_s) <= 60.0 + 1e-9)
+
+
+def test_reduced_costs_price_columns():
+    rng = np.random.default_rng(3)
+    tA = [rng.random((40, 4)) * 0.15]
+    oA = [rng.random((30, 4)) * 0.1]
+    p = _problem(tA, oA, lim=5.0, allow=2.0, v150=0.5)
+    r = dvlp.solve_dose_volume_lp(p)
+    # a column that delivers nothing only costs its dwell-time penalty
+    rc0 = dvlp.reduced_costs(p, r, [np.zeros((40, 1))], [np.zeros((30, 1))])
+    assert rc0[0] == pytest.approx(1e-5 / 60.0)
+    # a copy of a column strictly between its bounds (basic in the LP) has reduced cost ~0
+    t = np.asarray(r.dwell_times_s)
+    inner = np.flatnonzero((t > 1e-6) & (t < 60 - 1e-6))
+    if inner.size:
+        k = int(inner[0])
+        rc = dvlp.reduced_costs(p, r, [tA[0][:, [k]]], [oA[0][:, [k]]])
+        assert abs(rc[0]) < 1e-6
+    # a column of pure target dose far below the OAR is worth something when coverage is incomplete
+    if r.v100_fraction[0] < 1.0:
+        rc_good = dvlp.reduced_costs(p, r, [np.full((40, 1), 0.2)], [np.zeros((30, 1))])
+        assert rc_good[0] < 0
