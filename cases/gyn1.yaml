@@ -19,6 +19,4 @@ oars:
 channel: {diameter_mm: 2.5, min_bend_radius_mm: 10, max_entry_angle_deg: 30, wall_mm: 1.0}
 dwell: {step_mm: 5.0, source: GammaMedPlus-HDR, air_kerma_strength_U: 40700}
 planner: {seed: 0}
-# dosimetric protocol: dwell times maximize V100 under hard D2cc limits and a hot-spot cap (V150 <= 60 % of
-# each target), the dose-volume model of docs/case-format.md; every method's layout gets the same optimizer
 dose: {optimizer: dose_volume, v150_max_percent: 60}

@@ -57,6 +57,9 @@ STL_HEADER = b"jointopt synthetic phantom, binary STL, units mm".ljust(80, b" ")
 _CHANNEL = {"diameter_mm": 2.5, "min_bend_radius_mm": 10, "max_entry_angle_deg": 30, "wall_mm": 1.0}
 _DWELL = {"step_mm": 5.0, "source": "GammaMedPlus-HDR", "air_kerma_strength_U": 40700}
 _PLANNER = {"seed": 0}
+#: the dosimetric protocol of every phantom: dwell times maximize V100 under hard D2cc limits and a hot-spot
+#: cap (V150 <= 60 % of each target), the same optimizer for every method's layout
+_DOSE = {"optimizer": "dose_volume", "v150_max_percent": 60}
 
 #: Rounding of translations found by numerical search (mm), for determinism.
 _PLACEMENT_ROUND_MM = 1e-3
@@ -564,6 +567,7 @@ def _write_case(
     channel: dict | None = None,
     dwell: dict | None = None,
     planner: dict | None = None,
+    dose: dict | None = None,
 ) -> pathlib.Path:
     """Write ``<out_dir>/<name>.yaml`` and ``<out_dir>/<name>/*.stl``; return the YAML path."""
     out = pathlib.Path(out_dir)
@@ -584,6 +588,7 @@ def _write_case(
         "channel": dict(channel or _CHANNEL),
         "dwell": dict(dwell or _DWELL),
         "planner": dict(planner or _PLANNER),
+        "dose": dict(dose or _DOSE),
     }
     path = out / f"{name}.yaml"
     with open(path, "w", encoding="utf-8") as fh:

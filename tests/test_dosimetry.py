@@ -84,9 +84,23 @@ def test_dose_volume_optimizer_keeps_the_hard_d2cc_limit(small):
     case, chans = small
     d, times = plan_dose(case, chans, optimizer="dose_volume")
     assert d["optimizer"]["name"] == "dose_volume"
-    assert d["optimizer"]["status"] in ("optimal", "time_limit")
+    assert d["optimizer"]["method"] == "lp_sequence" and d["optimizer"]["status"] == "feasible"
+    # the LP sequence works on every dose point, so the limit holds exactly on the evaluation grid
+    assert d["oars"]["organ"]["D2cc"] <= 4.0 * (1 + 1e-6)
+
+
+def test_dose_volume_milp_starts_from_the_lp_sequence(small):
+    case, chans = small
+    spec = case.spec.model_copy(update={"dose": case.spec.dose.model_copy(
+        update={"dose_volume_method": "milp", "time_limit_s": 10.0, "v150_max_percent": 60})})
+    case2 = case.__class__(case.name, case.description, case.path, spec, case.implant, case.voids, case.entry,
+                           case.targets, case.oars)
+    d_milp, _ = plan_dose(case2, chans, optimizer="dose_volume")
+    assert d_milp["optimizer"]["method"] == "milp"
+    assert d_milp["optimizer"]["status"] in ("optimal", "time_limit")
+    assert d_milp["optimizer"]["gap"] is not None
     # the model enforces the limit on its (sub)sampled points; allow the discretization slack of one voxel
-    assert d["oars"]["organ"]["D2cc"] <= 4.0 * 1.02
+    assert d_milp["oars"]["organ"]["D2cc"] <= 4.0 * 1.02
 
 
 def test_no_dwells_is_a_status(small):

@@ -17,7 +17,7 @@ from jointopt import phantoms
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 
-TOP_KEYS = ["name", "description", "implant", "entry", "targets", "oars", "channel", "dwell", "planner"]
+TOP_KEYS = ["name", "description", "implant", "entry", "targets", "oars", "channel", "dwell", "planner", "dose"]
 
 WRITERS = {
     "gyn1": phantoms.write_gyn1_case,
@@ -86,6 +86,7 @@ def test_yaml_format(case_dirs, name):
     assert set(doc["channel"]) == {"diameter_mm", "min_bend_radius_mm", "max_entry_angle_deg", "wall_mm"}
     assert set(doc["dwell"]) == {"step_mm", "source", "air_kerma_strength_U"}
     assert set(doc["planner"]) == {"seed"}
+    assert doc["dose"] == {"optimizer": "dose_volume", "v150_max_percent": 60}
     assert doc["targets"] and all(set(t) == {"name", "mesh", "prescription_gy"} for t in doc["targets"])
     assert all(set(o) == {"name", "mesh", "d2cc_limit_gy"} for o in doc["oars"])
     rels = [doc["implant"]["mesh"], *doc["implant"]["voids"]] + [x["mesh"] for x in doc["targets"] + doc["oars"]]
