@@ -94,10 +94,13 @@ class DVLPResult:
     status: str  # "optimal", or the LP's failure
 
 
-def _hot_release(dose, vol, threshold, cap_cm3):
-    """Indices of the hottest points whose total volume fits in ``cap_cm3`` (released from the hard cap)."""
+def _hot_release(dose, vol, threshold, cap_cm3, *, strict: bool = False):
+    """Indices of the hottest points whose total volume fits in ``cap_cm3`` (released from the hard cap).
+    ``strict``: strictly less than ``cap_cm3`` -- for D2cc, because the dose-volume histogram's D2cc is the
+    dose of the point where the hottest volume reaches 2 cm^3, so 2 cm^3 above the limit already breaks it."""
     order = np.argsort(-dose, kind="stable")
-    keep = np.cumsum(vol[order]) <= cap_cm3 * (1 + 1e-12)
+    cum = np.cumsum(vol[order])
+    keep = cum < cap_cm3 * (1 - 1e-9) if strict else cum <= cap_cm3 * (1 + 1e-12)
     return order[keep]
 
 
@@ -120,7 +123,7 @@ def evaluate(problem: DVProblem, t: np.ndarray) -> tuple[float, np.ndarray, bool
             ok &= hot <= problem.v150_max_fraction * vol.sum() * (1 + 1e-9)
     for B, vol, lim, alw in zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy, problem.allowance_cm3):
         over = float(vol[B @ t > lim * (1 - m)].sum())
-        ok &= over <= alw * (1 + 1e-9)
+        ok &= over == 0.0 or over < alw * (1 - 1e-9)  # strict: see _hot_release
     ok &= bool(np.all(t >= -1e-9) and np.all(t <= problem.max_dwell_time_s * (1 + 1e-9)))
     obj = float(np.mean(cov)) if problem.weighting == "mean" and cov else vcov / max(vtot, 1e-300)
     return obj, np.array(cov), bool(ok)
@@ -277,7 +280,7 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
                                                problem.allowance_cm3)):
         L = lim * (1 - mg)
         free = np.zeros(len(vol), bool)
-        free[_hot_release(B @ t_ref, vol, L, alw)] = True
+        free[_hot_release(B @ t_ref, vol, L, alw, strict=True)] = True
         rows = np.flatnonzero(~free & (B.sum(axis=1) * T > L))
         if rows.size:
             A_rows.append(sp.hstack([sp.csr_matrix(B[rows]), sp.csr_matrix((rows.size, n_s))]))

@@ -31,8 +31,10 @@ def test_oar_limit_decides_which_points_can_be_covered():
     assert r.feasible
     assert r.v100_fraction[0] == pytest.approx(0.5)  # the known optimum: only point 1
     assert float((np.asarray(oA[0]) @ r.dwell_times_s)[0]) <= 4.0 + 1e-6
-    # with a 1 cm^3 allowance the OAR point may exceed: both covered
-    r2 = dvlp.solve_dose_volume_lp(_problem(tA, oA, allow=1.0))
+    # exactly 1 cm^3 above the limit already makes D1cc exceed it (DVH convention): still only point 1
+    assert dvlp.solve_dose_volume_lp(_problem(tA, oA, allow=1.0)).v100_fraction[0] == pytest.approx(0.5)
+    # with a 1.5 cm^3 allowance the 1 cm^3 OAR point may exceed: both covered
+    r2 = dvlp.solve_dose_volume_lp(_problem(tA, oA, allow=1.5))
     assert r2.v100_fraction[0] == pytest.approx(1.0)
 
 
