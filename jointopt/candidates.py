@@ -17,7 +17,7 @@
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field as dc_field
 
 import numpy as np
 import trimesh
@@ -35,6 +35,7 @@ class CandidateSet:
     voxel_covered: np.ndarray  # (v,) bool: within cover tolerance of some segment
     marked_faces: int
     voxel_size_mm: float
+    marked_face_ids: np.ndarray = dc_field(default_factory=lambda: frozen(np.zeros(0), dtype=np.int64))  # marked triangles
 
     @property
     def coverage_fraction(self) -> float:
@@ -92,14 +93,15 @@ def generate_candidates(case, env, *, rng: np.random.Generator) -> CandidateSet:
     tol_cover = opts.cover_tolerance_mm or w
     implant = case.implant.to_trimesh()
     faces = mark_faces(implant, [t.mesh.to_trimesh() for t in case.targets], opts.mark_range_mm)
-    empty = CandidateSet((), frozen(np.zeros((0, 3))), np.zeros(0, dtype=bool), int(len(faces)), w)
+    face_ids = frozen(faces, dtype=np.int64)
+    empty = CandidateSet((), frozen(np.zeros((0, 3))), np.zeros(0, dtype=bool), int(len(faces)), w, face_ids)
     if len(faces) == 0:
         return empty
     reps = layer_points(implant, faces, env.field, depth_mm=required, required_mm=required, voxel_mm=w, rng=rng)
     if len(reps) == 0:
         return empty
     segments, covered = _pack_pencils(reps, case, checker, tol_cover)
-    return CandidateSet(tuple(segments), frozen(reps), frozen(covered, dtype=bool), int(len(faces)), w)
+    return CandidateSet(tuple(segments), frozen(reps), frozen(covered, dtype=bool), int(len(faces)), w, face_ids)
 
 
 def layer_points(implant: trimesh.Trimesh, faces: np.ndarray, field, *, depth_mm: float, required_mm: float,
@@ -372,7 +374,7 @@ def generate_superset(case, env, base: CandidateSet, *, max_candidates: int, lay
     layer_reps = [reps]
     if layers > 1:
         implant = case.implant.to_trimesh()
-        faces = mark_faces(implant, [t.mesh.to_trimesh() for t in case.targets], opts.mark_range_mm)
+        faces = np.asarray(base.marked_face_ids)  # the seed's marked triangles, deeper
         required = ch.clearance_mm + env.margin_mm + opts.segment_inset_mm
         rng = rng if rng is not None else np.random.default_rng(0)
         for k in range(1, layers):

@@ -61,6 +61,31 @@ def dose_points(case) -> DosePoints:
     return DosePoints(tuple(names), tuple(kinds), tuple(pts), tuple(vox), frozen(grid[keep]), h**3 / 1000.0)
 
 
+def threshold_gy(case, name: str, kind: str) -> float:
+    """The prescription of target ``name`` or the D2cc limit of OAR ``name``."""
+    if kind == "target":
+        return next(t.prescription_gy for t in case.targets if t.name == name)
+    return next(o.d2cc_limit_gy for o in case.oars if o.name == name)
+
+
+def structures(case, dp: DosePoints, rates, points_mm=None, voxel_cm3=None) -> list[selection.Structure]:
+    """:class:`jointopt.selection.Structure` per dose-point set of ``dp`` (same order) from its dose-rate
+    matrix in ``rates``; ``points_mm`` / ``voxel_cm3`` override ``dp``'s (for a subsample)."""
+    points_mm = dp.points_mm if points_mm is None else points_mm
+    voxel_cm3 = dp.voxel_cm3 if voxel_cm3 is None else voxel_cm3
+    out = []
+    for name, kind, A, v, pts in zip(dp.names, dp.kinds, rates, voxel_cm3, points_mm):
+        vol = np.full(len(pts), v)
+        make = selection.Structure.target if kind == "target" else selection.Structure.oar
+        out.append(make(A, vol, threshold_gy(case, name, kind), name=name))
+    return out
+
+
+def v150_fraction(dose_spec) -> float | None:
+    """``dose.v150_max_percent`` as a fraction (None: no hot-spot cap)."""
+    return None if dose_spec.v150_max_percent is None else dose_spec.v150_max_percent / 100.0
+
+
 def _inside(mesh, points) -> np.ndarray:
     w = igl.fast_winding_number(np.asarray(mesh.vertices_mm, dtype=np.float64),
                                 np.asarray(mesh.faces, dtype=np.int64), np.ascontiguousarray(points))
@@ -90,15 +115,8 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[dict, li
     D = np.vstack(dirs)
     rates = [dose_rate_matrix(p, P, D, source=case.dwell.source, air_kerma_strength_U=case.dwell.air_kerma_strength_U)
              for p in dp.points_mm]
-    structs = []
-    for name, kind, A, v, pts in zip(dp.names, dp.kinds, rates, dp.voxel_cm3, dp.points_mm):
-        vol = np.full(len(pts), v)
-        if kind == "target":
-            rx = next(t.prescription_gy for t in case.targets if t.name == name)
-            structs.append(selection.Structure.target(A, vol, rx, name=name))
-        else:
-            lim = next(o.d2cc_limit_gy for o in case.oars if o.name == name)
-            structs.append(selection.Structure.oar(A, vol, lim, name=name))
+    structs = structures(case, dp, rates)
+    v150 = v150_fraction(spec)
     offsets = np.cumsum([0] + [len(p) for p in pos])
     pairs = np.array([(i, i + 1) for k in range(len(pos)) for i in range(offsets[k], offsets[k + 1] - 1)],
                      dtype=int).reshape(-1, 2)
@@ -112,7 +130,6 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[dict, li
         opt = {"name": "lp", "solver": res.solver, "status": res.status,
                "objective": _num(res.objective), "time_s": res.solve_time_s, "message": res.message}
     elif spec.dose_volume_method == "lp_sequence":
-        v150 = None if spec.v150_max_percent is None else spec.v150_max_percent / 100.0
         prob = dvlp.DVProblem.from_structures([s for s in structs if s.kind == "target"],
                                               [s for s in structs if s.kind == "oar"],
                                               max_dwell_time_s=spec.max_dwell_time_s, v150_max_fraction=v150)
@@ -130,7 +147,6 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[dict, li
         og = [selection.subsample_structure(s, spec.max_optimization_points, seed=case.planner.seed)
               for s in structs if s.kind == "oar"]
         segs = [np.arange(offsets[k], offsets[k + 1]) for k in range(len(pos)) if offsets[k + 1] > offsets[k]]
-        v150 = None if spec.v150_max_percent is None else spec.v150_max_percent / 100.0
         # the LP sequence on the same points is the MIP start: the MILP can only improve on it
         start = dvlp.solve_dose_volume_lp(dvlp.DVProblem.from_structures(
             tg, og, max_dwell_time_s=spec.max_dwell_time_s, v150_max_fraction=v150), rounds=spec.lp_rounds,
@@ -155,13 +171,12 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[dict, li
     for name, kind, A, v in zip(dp.names, dp.kinds, rates, dp.voxel_cm3):
         d = A @ t
         if kind == "target":
-            rx = next(tt.prescription_gy for tt in case.targets if tt.name == name)
+            rx = threshold_gy(case, name, kind)
             m = target_metrics(d, v, rx)
             m["COIN"] = coin(d, v, body_dose, dp.body_voxel_cm3, rx)
             metrics_t[name] = _jsonable(m)
         else:
-            lim = next(o.d2cc_limit_gy for o in case.oars if o.name == name)
-            metrics_o[name] = _jsonable(oar_metrics(d, v, lim))
+            metrics_o[name] = _jsonable(oar_metrics(d, v, threshold_gy(case, name, kind)))
         bins = np.linspace(0, max(1e-9, float(d.max()) * 1.02), DVH_BINS)
         dd, vv = cumulative_dvh(d, v, bins)
         dvh[name] = {"dose_gy": np.round(dd, 4).tolist(), "volume_percent": np.round(vv, 3).tolist()}

@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from .geometry import frozen
@@ -190,12 +191,11 @@ def _soft_lp(problem: DVProblem, epsilon_time: float):
     n = problem.n_dwells
     T = problem.max_dwell_time_s
     vt = sum(float(v.sum()) for v in problem.target_volumes_cm3)
-    blocks_A, rhs, cost = [], [], []
+    rhs, cost = [], []
     nv = 0
-    specs, specs_t = [], []
-    for A, vol, p in zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy):
-        specs.append(("under", A, problem.point_weights(len(specs_t)), p))
-        specs_t.append(None)
+    specs = []
+    for k, (A, vol, p) in enumerate(zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy)):
+        specs.append(("under", A, problem.point_weights(k), p))
         if problem.v150_max_fraction is not None:
             specs.append(("hot", A, vol / vt, problem.v150_factor * p))
     for B, vol, lim in zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy):
@@ -209,8 +209,6 @@ def _soft_lp(problem: DVProblem, epsilon_time: float):
         rows.append((sign * A, nv, m, -sign * thr))
         cost.append(w)
         nv += m
-    import scipy.sparse as sp
-
     Aub = []
     for Ablk, off, m, b in rows:
         E = sp.csr_matrix((-np.ones(m), (np.arange(m), off + np.arange(m))), shape=(m, nv))
@@ -226,42 +224,37 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
     """The hard LP around the released sets of ``t_ref``. Returns ``(t, duals)`` or None. ``escalate > 0``
     counts every target point's dose up to ``(1 + escalate) p`` (the polish: covered points stay covered and
     their dose rises, which lifts D90)."""
-    import scipy.sparse as sp
-
     n = problem.n_dwells
     T = problem.max_dwell_time_s
     mg = problem.margin
-    vt = sum(float(v.sum()) for v in problem.target_volumes_cm3)
+    # surrogate variables s_j (one per target point in the objective), after the n dwell times
+    soft_sets = [np.flatnonzero((~hard | (escalate > 0)) & (vol > 0))
+                 for hard, vol in zip(hard_cover, problem.target_volumes_cm3)]
+    n_s = int(sum(x.size for x in soft_sets))
+    width = n + n_s
+
+    def rows_of(M):  # rows acting on t only
+        return sp.hstack([sp.csr_matrix(M), sp.csr_matrix((M.shape[0], n_s))])
+
     A_rows, b_rows, groups = [], [], []
-    s_cols = []  # (target k, point indices) of the surrogate variables
-    s_off = n
-    cover_idx = []
-    for k, (A, vol, p) in enumerate(zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy)):
-        pk = p * (1 + mg)
+    for k, (A, p) in enumerate(zip(problem.target_rates, problem.prescription_gy)):
         hard = hard_cover[k]
-        soft = np.flatnonzero((~hard | (escalate > 0)) & (vol > 0))
         if hard.any():  # covered stays covered: -A t <= -p
-            A_rows.append(sp.hstack([sp.csr_matrix(-A[hard]), sp.csr_matrix((int(hard.sum()), 0))]))
-            b_rows.append(np.full(int(hard.sum()), -pk))
+            A_rows.append(rows_of(-A[hard]))
+            b_rows.append(np.full(int(hard.sum()), -p * (1 + mg)))
             groups.append(("keep", k, np.flatnonzero(hard)))
-        cover_idx.append((k, soft))
-        s_cols.append(soft.size)
-    n_s = int(sum(s_cols))
-    # pad the "keep" blocks to the full width now that n_s is known
-    A_rows = [sp.hstack([blk, sp.csr_matrix((blk.shape[0], n + n_s - blk.shape[1]))]) for blk in A_rows]
-    c = np.zeros(n + n_s)
+    c = np.zeros(width)
     c[:n] = epsilon_time / T
     off = n
-    for (k, soft) in cover_idx:
+    for k, soft in enumerate(soft_sets):
         A = problem.target_rates[k]
-        vol = problem.target_volumes_cm3[k]
         pk = problem.prescription_gy[k] * (1 + mg)
         m = soft.size
         if m == 0:
             continue
         # p s_j - A_j t <= 0
-        S = sp.csr_matrix((np.full(m, pk), (np.arange(m), off + np.arange(m))), shape=(m, n + n_s))
-        A_rows.append(sp.hstack([sp.csr_matrix(-A[soft]), sp.csr_matrix((m, n_s))]) + S)
+        S = sp.csr_matrix((np.full(m, pk), (np.arange(m), off + np.arange(m))), shape=(m, width))
+        A_rows.append(rows_of(-A[soft]) + S)
         b_rows.append(np.zeros(m))
         groups.append(("cover", k, soft))
         c[off:off + m] = -problem.point_weights(k)[soft]
@@ -273,7 +266,7 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
             free[_hot_release(A @ t_ref, vol, h, problem.v150_max_fraction * vol.sum())] = True
             rows = np.flatnonzero(~free & (A.sum(axis=1) * T > h))
             if rows.size:
-                A_rows.append(sp.hstack([sp.csr_matrix(A[rows]), sp.csr_matrix((rows.size, n_s))]))
+                A_rows.append(rows_of(A[rows]))
                 b_rows.append(np.full(rows.size, h))
                 groups.append(("hot", k, rows))
     for k, (B, vol, lim, alw) in enumerate(zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy,
@@ -283,7 +276,7 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
         free[_hot_release(B @ t_ref, vol, L, alw, strict=True)] = True
         rows = np.flatnonzero(~free & (B.sum(axis=1) * T > L))
         if rows.size:
-            A_rows.append(sp.hstack([sp.csr_matrix(B[rows]), sp.csr_matrix((rows.size, n_s))]))
+            A_rows.append(rows_of(B[rows]))
             b_rows.append(np.full(rows.size, L))
             groups.append(("oar", k, rows))
     if not A_rows:
@@ -309,11 +302,8 @@ def reduced_costs(problem: DVProblem, result: DVLPResult, target_rates, oar_rate
     """Reduced cost (objective units per second) of new columns with the given dose rates at the problem's
     points (``target_rates[k]``: (m_k, n_new), ``oar_rates[k]``: (m_o, n_new)). Negative = the surrogate
     coverage grows when the column gets dwell time; ``-T * min(0, rc)`` is the first-order gain."""
-    n_new = None
-    for a in list(target_rates) + list(oar_rates):
-        n_new = a.shape[1]
-        break
-    rc = np.full(n_new or 0, epsilon_time / problem.max_dwell_time_s)
+    n_new = next((a.shape[1] for a in (*target_rates, *oar_rates)), 0)
+    rc = np.full(n_new, epsilon_time / problem.max_dwell_time_s)
     for kind, items in result.duals.items():
         for k, idx, y in items:
             if kind in ("keep", "cover"):

@@ -32,7 +32,7 @@ from . import selection
 from .candidates import generate_superset
 from .dose import dose_rate_matrix
 from . import dvlp
-from .dosimetry import dose_points
+from .dosimetry import dose_points, structures, v150_fraction
 from .geometry import segment_segment_distance
 from .planning import ChannelObstacles
 from .planning.layout import plan_layout
@@ -104,18 +104,11 @@ def _plan_milp(case, env, base_candidates, *, seed: int, progress=None) -> tuple
     D = np.vstack([np.repeat(s.direction[None], len(s.dwell_positions_mm), 0) for s in cands])
     offsets = np.cumsum([0] + [len(s.dwell_positions_mm) for s in cands])
     blocks = [np.arange(offsets[k], offsets[k + 1]) for k in range(len(cands))]
-    targets, oars = [], []
-    for name, kind, pts, vox in zip(dp.names, dp.kinds, dp.points_mm, dp.voxel_cm3):
-        A = dose_rate_matrix(pts, P, D, source=case.dwell.source, air_kerma_strength_U=case.dwell.air_kerma_strength_U)
-        vol = np.full(len(pts), vox)
-        if kind == "target":
-            rx = next(t.prescription_gy for t in case.targets if t.name == name)
-            s = selection.Structure.target(A, vol, rx, name=name)
-            targets.append(selection.subsample_structure(s, sel.max_points, seed=seed))
-        else:
-            lim = next(o.d2cc_limit_gy for o in case.oars if o.name == name)
-            s = selection.Structure.oar(A, vol, lim, name=name)
-            oars.append(selection.subsample_structure(s, sel.max_points, seed=seed))
+    rates = [dose_rate_matrix(pts, P, D, source=case.dwell.source, air_kerma_strength_U=case.dwell.air_kerma_strength_U)
+             for pts in dp.points_mm]
+    structs = [selection.subsample_structure(s, sel.max_points, seed=seed) for s in structures(case, dp, rates)]
+    targets = [s for s in structs if s.kind == "target"]
+    oars = [s for s in structs if s.kind == "oar"]
     conflicts = _conflicts(cands, case.channel.separation_mm)
     timings["dose_matrices"] = time.perf_counter() - t0 - timings["superset"] - timings["precheck"]
     timings["milp"] = 0.0
@@ -133,7 +126,7 @@ def _plan_milp(case, env, base_candidates, *, seed: int, progress=None) -> tuple
         res = selection.select_segments(
             targets, oars, blocks, max_dwell_time_s=dspec.max_dwell_time_s, conflicts=conflicts,
             max_channels=sel.max_channels, entry_capacity=cap,
-            v150_max_fraction=None if dspec.v150_max_percent is None else dspec.v150_max_percent / 100,
+            v150_max_fraction=v150_fraction(dspec),
             forbidden_segments=sorted(forbidden), warm_start=warm, solver="HIGHS", options=opts)
         entry = {"iteration": it, "status": res.status, "objective": _num(res.objective), "bound": _num(res.bound),
                  "gap": _num(res.gap), "solve_time_s": res.solve_time_s,
@@ -193,15 +186,13 @@ def _plan_column_generation(case, env, base_candidates, *, seed: int, progress=N
     t1 = time.perf_counter()
     dp = dose_points(case)
     rng = np.random.default_rng([seed, 4])
-    pts, vols, kinds, lims = [], [], [], []
-    for name, kind, p, vox in zip(dp.names, dp.kinds, dp.points_mm, dp.voxel_cm3):
+    pts, vox = [], []  # the selection's subsample of every dose-point set (each point standing for more volume)
+    for p, v in zip(dp.points_mm, dp.voxel_cm3):
         idx = np.sort(rng.choice(len(p), size=min(sel.max_points, len(p)), replace=False)) if len(p) else np.zeros(0, int)
         pts.append(p[idx])
-        vols.append(np.full(len(idx), vox * len(p) / max(1, len(idx))))
-        kinds.append(kind)
-        lims.append(next(t.prescription_gy for t in case.targets if t.name == name) if kind == "target"
-                    else next(o.d2cc_limit_gy for o in case.oars if o.name == name))
+        vox.append(v * len(p) / max(1, len(idx)))
     src, sk = case.dwell.source, case.dwell.air_kerma_strength_U
+    is_target = [k == "target" for k in dp.kinds]
 
     def rates(P, D):
         return [dose_rate_matrix(p, P, D, source=src, air_kerma_strength_U=sk) for p in pts]
@@ -211,15 +202,14 @@ def _plan_column_generation(case, env, base_candidates, *, seed: int, progress=N
             return [np.zeros((len(p), 0)) for p in pts]
         return rates(np.vstack([c.dwell_positions_mm for c in chs]), np.vstack([c.dwell_directions for c in chs]))
 
-    it_t = [k for k in range(len(kinds)) if kinds[k] == "target"]
-    it_o = [k for k in range(len(kinds)) if kinds[k] == "oar"]
+    def split(cols):  # (target blocks, OAR blocks)
+        return [c for c, t in zip(cols, is_target) if t], [c for c, t in zip(cols, is_target) if not t]
 
     def problem(cols):
-        return dvlp.DVProblem(tuple(cols[k] for k in it_t), tuple(vols[k] for k in it_t),
-                              tuple(lims[k] for k in it_t), tuple(cols[k] for k in it_o),
-                              tuple(vols[k] for k in it_o), tuple(lims[k] for k in it_o),
-                              tuple(2.0 for _ in it_o), dspec.max_dwell_time_s,
-                              None if dspec.v150_max_percent is None else dspec.v150_max_percent / 100.0)
+        st = structures(case, dp, cols, points_mm=pts, voxel_cm3=vox)
+        return dvlp.DVProblem.from_structures([s for s in st if s.kind == "target"], [s for s in st if s.kind == "oar"],
+                                              max_dwell_time_s=dspec.max_dwell_time_s,
+                                              v150_max_fraction=v150_fraction(dspec))
 
     cur = columns(channels)
     cand_cols = [rates(c.dwell_positions_mm, np.repeat(c.direction[None], len(c.dwell_positions_mm), 0))
@@ -252,17 +242,17 @@ def _plan_column_generation(case, env, base_candidates, *, seed: int, progress=N
             record["iterations"].append(entry)
             status = "no_room" if cands else status
             break
-        T = prob.max_dwell_time_s
-        priced = []
-        for i in fits:
-            rc = dvlp.reduced_costs(prob, lp, [cand_cols[i][k] for k in it_t], [cand_cols[i][k] for k in it_o])
-            priced.append((float(T * np.maximum(0.0, -rc).sum()), i))
+        # first-order gain of each fitting candidate: T_max x its dwells' negative reduced costs (one pricing call)
+        rc = dvlp.reduced_costs(prob, lp, *split([np.hstack([cand_cols[i][k] for i in fits]) for k in range(len(pts))]))
+        ends = np.cumsum([len(cands[i].dwell_positions_mm) for i in fits])
+        priced = [(float(prob.max_dwell_time_s * np.maximum(0.0, -r).sum()), i)
+                  for r, i in zip(np.split(rc, ends[:-1]), fits)]
         priced.sort(key=lambda g: (-g[0], cands[g[1]].id))
         trials = []
         for g, i in priced[: sel.price_top]:
             if g <= 0:
                 break
-            p2 = prob.with_columns([cand_cols[i][k] for k in it_t], [cand_cols[i][k] for k in it_o])
+            p2 = prob.with_columns(*split(cand_cols[i]))
             r2 = dvlp.solve_dose_volume_lp(p2, rounds=dspec.lp_rounds)
             trials.append((r2.objective - lp.objective, i, p2, r2, g))
         trials.sort(key=lambda x: (-x[0], cands[x[1]].id))
