@@ -13,6 +13,14 @@ takes as its start (so the MILP can only improve on it):
 3. the hard LP maximizes the coverage surrogate sum(min(1, d_j / p_j)); covered points then become hard
    (d_j >= p_j) and the released sets are rebuilt around the new hot points, and the LP is solved again, for
    a few rounds. Every round's point is feasible for the true constraints, and the best true V100 is kept.
+   Each later round also keeps every target's D90 (the points at or above it stay at or above it): without
+   that, a round that covers a few more points of one target could spend an OAR's budget by cooling another
+   target (measured on an 11-channel gyn1 layout: side-tumour D90 8.13 Gy without the D90 rows, 8.67 Gy
+   with them; top-tumour V100 92.86 / 92.84 %).
+4. The polish (``polish > 0``) then counts dose up to (1 + polish) p, keeping the covered points and the D90s.
+
+``start`` begins the sequence from a given feasible plan (e.g. a plan on fewer dwell positions, zeros at the
+new ones) instead of the soft LP, and the result never has a lower V100 or D90 on any target than the start.
 
 The final LP's duals price a column that is not in the model (a dwell position of a candidate channel): its
 reduced cost says how much the surrogate would gain per second of dwell time there. The joint planner uses it
@@ -28,6 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
+from .dose.dvh import dose_at_volume
 from .geometry import frozen
 
 
@@ -107,49 +116,69 @@ def _hot_release(dose, vol, threshold, cap_cm3, *, strict: bool = False):
 
 def evaluate(problem: DVProblem, t: np.ndarray) -> tuple[float, np.ndarray, bool]:
     """True objective (mean or pooled V100 fraction, per ``weighting``), V100 per target and feasibility of
-    ``t`` (exact thresholds)."""
-    m = problem.margin
+    ``t``, with the dose-volume histogram's own thresholds (:mod:`jointopt.dose.dvh`: covered ``d >= p``, hot
+    ``d >= 1.5 p``, an OAR point over its limit ``d > limit``). The LPs apply ``margin`` inwards, so a row that
+    binds in an LP sits on the safe side of these thresholds despite round-off."""
     cov = []
     vtot = 0.0
     vcov = 0.0
     ok = True
     for A, vol, p in zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy):
         d = A @ t
-        c = float(vol[d >= p * (1 + m) * (1 - 1e-12)].sum())
+        c = float(vol[d >= p].sum())
         cov.append(c / max(vol.sum(), 1e-300))
         vtot += float(vol.sum())
         vcov += c
         if problem.v150_max_fraction is not None:
-            hot = float(vol[d > problem.v150_factor * p * (1 - m)].sum())
+            hot = float(vol[d >= problem.v150_factor * p].sum())
             ok &= hot <= problem.v150_max_fraction * vol.sum() * (1 + 1e-9)
     for B, vol, lim, alw in zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy, problem.allowance_cm3):
-        over = float(vol[B @ t > lim * (1 - m)].sum())
+        over = float(vol[B @ t > lim].sum())
         ok &= over == 0.0 or over < alw * (1 - 1e-9)  # strict: see _hot_release
     ok &= bool(np.all(t >= -1e-9) and np.all(t <= problem.max_dwell_time_s * (1 + 1e-9)))
     obj = float(np.mean(cov)) if problem.weighting == "mean" and cov else vcov / max(vtot, 1e-300)
     return obj, np.array(cov), bool(ok)
 
 
+def d90_gy(problem: DVProblem, t: np.ndarray) -> np.ndarray:
+    """Each target's D90 (Gy) at ``t``, with the dose-volume histogram's convention."""
+    return np.array([dose_at_volume(A @ t, vol, percent=90.0) if len(vol) else np.inf
+                     for A, vol in zip(problem.target_rates, problem.target_volumes_cm3)])
+
+
 def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = 6, epsilon_time: float = 1e-5,
-                         polish: float = 0.0) -> DVLPResult:
-    """Feasible dwell times for the dose-volume model by the LP sequence described in the module docstring."""
+                         polish: float = 0.0, start: np.ndarray | None = None) -> DVLPResult:
+    """Feasible dwell times for the dose-volume model by the LP sequence described in the module docstring.
+
+    Once a round has a feasible point, every later LP keeps that point's covered target points covered and each
+    target's D90 at least as high (the points at or above it stay at or above it), so no round lowers any
+    target's V100 or D90 while the objective climbs. ``start`` (dwell times, e.g. a plan on a subset of these
+    dwell positions with zeros elsewhere) makes the sequence begin from that plan instead of the soft LP when it
+    is feasible: the result then never has a lower V100 or D90 on any target than ``start``."""
     n = problem.n_dwells
     T = problem.max_dwell_time_s
     if n == 0:
         return DVLPResult(frozen(np.zeros(0)), 0.0, np.zeros(len(problem.target_rates)), True, 0, {}, "optimal")
-    t_soft = _soft_lp(problem, epsilon_time)
     best_t = np.zeros(n)
     best = evaluate(problem, best_t)
+    from_start = False
+    if start is not None:
+        s0 = np.clip(np.asarray(start, float).reshape(n), 0.0, T)
+        v0 = evaluate(problem, s0)
+        if v0[2]:
+            best_t, best, from_start = s0, v0, True
+    t_ref = best_t if from_start else _soft_lp(problem, epsilon_time)
+    t_ref = t_ref if t_ref is not None else np.zeros(n)
     duals: dict = {}
     status = "optimal"
-    t_ref = t_soft if t_soft is not None else np.zeros(n)
-    hard_cover = [np.zeros(len(v), bool) for v in problem.target_volumes_cm3]
+    floors = _floors(problem, best_t) if from_start else None
+    hard_cover = _covered(problem, best_t) if from_start else [np.zeros(len(v), bool) for v in problem.target_volumes_cm3]
     done = 0
     for r in range(rounds):
-        out = _hard_lp(problem, t_ref, hard_cover, epsilon_time)
+        out = _hard_lp(problem, t_ref, hard_cover, epsilon_time, floors=floors)
         done = r + 1
         if out is None:
-            status = "lp_failed" if r == 0 else status
+            status = "lp_failed" if r == 0 and not from_start else status
             break
         t, duals_r = out
         t = np.clip(t, 0.0, T)
@@ -157,25 +186,48 @@ def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = 6, epsilon_time: f
         if not val[2]:  # numerical slack broke a threshold: scale back until it holds
             t = _scale_feasible(problem, t)
             val = evaluate(problem, t)
-        improved = val[2] and val[0] > best[0] + 1e-9
+        improved = val[2] and val[0] > best[0] + 1e-9 and _keeps(problem, t, val, best, floors)
         if improved or not duals:
             duals = duals_r
         if improved:
             best_t, best = t, val
-        else:
-            if r > 0:
-                break
+        elif r > 0 or from_start:
+            break
         t_ref = best_t
-        m = problem.margin
-        hard_cover = [(A @ best_t) >= p * (1 + m) for A, p in zip(problem.target_rates, problem.prescription_gy)]
+        if best[2] and (best[0] > 0 or from_start):
+            hard_cover, floors = _covered(problem, best_t), _floors(problem, best_t)
     if polish > 0 and best[0] > 0:
-        out = _hard_lp(problem, best_t, hard_cover, epsilon_time, escalate=polish)
+        out = _hard_lp(problem, best_t, hard_cover, epsilon_time, escalate=polish, floors=floors)
         if out is not None:
             t = np.clip(out[0], 0.0, T)
             val = evaluate(problem, t)
-            if val[2] and val[0] >= best[0] - 1e-12 and np.all(val[1] >= best[1] - 1e-12):
+            if val[2] and val[0] >= best[0] - 1e-12 and _keeps(problem, t, val, best, floors):
                 best_t, best = t, val
     return DVLPResult(frozen(best_t), float(best[0]), frozen(best[1]), bool(best[2]), done, duals, status)
+
+
+def _covered(problem: DVProblem, t: np.ndarray) -> list[np.ndarray]:
+    """Target points covered at ``t`` with the LPs' margin (these stay covered in the next LP)."""
+    m = problem.margin
+    return [(A @ t) >= p * (1 + m) for A, p in zip(problem.target_rates, problem.prescription_gy)]
+
+
+def _floors(problem: DVProblem, t: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """Per target: the points at or above its D90 at ``t`` and that D90 (they stay at or above it)."""
+    out = []
+    for A, f in zip(problem.target_rates, d90_gy(problem, t)):
+        d = A @ t
+        out.append((d >= f, float(f)))
+    return out
+
+
+def _keeps(problem: DVProblem, t, val, best, floors) -> bool:
+    """``t`` (evaluated as ``val``) loses no target's V100 against ``best`` and, under floors, no D90."""
+    if floors is None:
+        return True
+    if np.any(val[1] < best[1] - 1e-12):
+        return False
+    return bool(np.all(d90_gy(problem, t) >= np.array([f for _, f in floors]) * (1 - 1e-6)))  # LP tolerance
 
 
 def _scale_feasible(problem: DVProblem, t: np.ndarray) -> np.ndarray:
@@ -220,7 +272,8 @@ def _soft_lp(problem: DVProblem, epsilon_time: float):
     return res.x[:n] if res.status == 0 else None
 
 
-def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: float, escalate: float = 0.0):
+def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: float, escalate: float = 0.0,
+             floors=None):
     """The hard LP around the released sets of ``t_ref``. Returns ``(t, duals)`` or None. ``escalate > 0``
     counts every target point's dose up to ``(1 + escalate) p`` (the polish: covered points stay covered and
     their dose rises, which lifts D90)."""
@@ -238,11 +291,20 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
 
     A_rows, b_rows, groups = [], [], []
     for k, (A, p) in enumerate(zip(problem.target_rates, problem.prescription_gy)):
-        hard = hard_cover[k]
+        hard = hard_cover[k].copy()
+        floor = None
+        if floors is not None:  # D90 floor: the points at or above it stay at or above it (-A t <= -f)
+            sel, f = floors[k]
+            floor = (sel & ~hard) if f <= p * (1 + mg) else sel
+            hard &= ~floor  # where the floor is above p it supersedes the cover row
         if hard.any():  # covered stays covered: -A t <= -p
             A_rows.append(rows_of(-A[hard]))
             b_rows.append(np.full(int(hard.sum()), -p * (1 + mg)))
             groups.append(("keep", k, np.flatnonzero(hard)))
+        if floor is not None and floor.any():
+            A_rows.append(rows_of(-A[floor]))
+            b_rows.append(np.full(int(floor.sum()), -f * (1 - 1e-9)))
+            groups.append(("keep", k, np.flatnonzero(floor)))
     c = np.zeros(width)
     c[:n] = epsilon_time / T
     off = n
@@ -288,6 +350,8 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
         # the "keep" rows may have become infeasible through the released sets: drop them once
         if any(g[0] == "keep" for g in groups) and escalate == 0:
             return _hard_lp(problem, t_ref, [np.zeros_like(h) for h in hard_cover], epsilon_time)
+        if floors is not None:
+            return None
         return None
     y = np.asarray(res.ineqlin.marginals)
     duals, pos = {}, 0

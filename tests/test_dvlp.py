@@ -83,3 +83,58 @@ def test_reduced_costs_price_columns():
     if r.v100_fraction[0] < 1.0:
         rc_good = dvlp.reduced_costs(p, r, [np.full((40, 1), 0.2)], [np.zeros((30, 1))])
         assert rc_good[0] < 0
+
+
+def test_evaluate_uses_the_dvh_thresholds():
+    # one dwell; point 0 gets exactly the prescription (covered, as V100 counts it), point 1 exactly 1.5 p (hot,
+    # as V150 counts it), the OAR point exactly its limit (not over it, as D2cc <= limit)
+    p = _problem([np.array([[7.0], [10.5]])], [np.array([[4.0]])], lim=4.0, v150=0.4, T=2.0)
+    obj, cov, ok = dvlp.evaluate(p, np.array([1.0]))
+    assert cov[0] == 1.0
+    assert not ok  # 50 % of the target at >= 1.5 p breaks the 40 % cap
+    p2 = _problem([np.array([[7.0], [10.5]])], [np.array([[4.0]])], lim=4.0, v150=0.5, T=2.0)
+    assert dvlp.evaluate(p2, np.array([1.0]))[2]
+
+
+def _random_problem(seed, n):
+    rng = np.random.default_rng(seed)
+    tA = [rng.random((30, n)) * 0.3, rng.random((20, n)) * 0.2]
+    oA = [rng.random((25, n)) * 0.2]
+    return _problem(tA, oA, lim=5.0, allow=3.0, v150=0.5)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_rounds_never_lower_a_target_v100_or_d90(seed):
+    # every round after the first keeps the covered points and each target's D90: more rounds never lose
+    p = _random_problem(seed, 6)
+    one = dvlp.solve_dose_volume_lp(p, rounds=1)
+    many = dvlp.solve_dose_volume_lp(p, rounds=8, polish=0.5)
+    assert one.feasible and many.feasible
+    assert np.all(np.asarray(many.v100_fraction) >= np.asarray(one.v100_fraction) - 1e-12)
+    t1, t8 = np.asarray(one.dwell_times_s), np.asarray(many.dwell_times_s)
+    if one.objective > 0:
+        assert np.all(dvlp.d90_gy(p, t8) >= dvlp.d90_gy(p, t1) * (1 - 1e-6))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_more_dwell_positions_started_from_the_plan_never_lose(seed):
+    # the plan of a subset of the dwell positions (zeros at the others) is the start: the superset's plan has no
+    # target with a lower V100 or D90, and the objective does not drop
+    full = _random_problem(100 + seed, 7)
+    sub = dvlp.DVProblem(tuple(a[:, :4] for a in full.target_rates), full.target_volumes_cm3, full.prescription_gy,
+                         tuple(b[:, :4] for b in full.oar_rates), full.oar_volumes_cm3, full.limit_gy,
+                         full.allowance_cm3, full.max_dwell_time_s, full.v150_max_fraction)
+    r_sub = dvlp.solve_dose_volume_lp(sub, polish=0.5)
+    start = np.concatenate([np.asarray(r_sub.dwell_times_s), np.zeros(3)])
+    r = dvlp.solve_dose_volume_lp(full, polish=0.5, start=start)
+    assert r.feasible
+    assert r.objective >= r_sub.objective - 1e-12
+    assert np.all(np.asarray(r.v100_fraction) >= np.asarray(r_sub.v100_fraction) - 1e-12)
+    assert np.all(dvlp.d90_gy(full, np.asarray(r.dwell_times_s)) >= dvlp.d90_gy(sub, np.asarray(r_sub.dwell_times_s)) * (1 - 1e-6))
+
+
+def test_an_infeasible_start_is_ignored():
+    p = _random_problem(5, 5)
+    r = dvlp.solve_dose_volume_lp(p, start=np.full(5, 60.0))  # everything hot: breaks the V150 cap and the OAR
+    assert not dvlp.evaluate(p, np.full(5, 60.0))[2]
+    assert r.feasible and r.objective == pytest.approx(dvlp.solve_dose_volume_lp(p).objective)
