@@ -253,7 +253,11 @@ def _plan_column_generation(case, env, base_candidates, *, seed: int, progress=N
             if g <= 0:
                 break
             p2 = prob.with_columns(*split(cand_cols[i]))
-            r2 = dvlp.solve_dose_volume_lp(p2, rounds=dspec.lp_rounds)
+            # the LP sequence from scratch and from the current plan (the candidate's dwells at zero), the better
+            # one: the second never loses, so a trial's gain is never negative
+            start = np.concatenate([np.asarray(lp.dwell_times_s), np.zeros(len(cands[i].dwell_positions_mm))])
+            r2 = max((dvlp.solve_dose_volume_lp(p2, rounds=dspec.lp_rounds, start=s0) for s0 in (None, start)),
+                     key=lambda r: r.objective)
             trials.append((r2.objective - lp.objective, i, p2, r2, g))
         trials.sort(key=lambda x: (-x[0], cands[x[1]].id))
         entry["priced"] = [{"candidate": int(cands[i].id), "priced_gain": g, "gain": gain}
