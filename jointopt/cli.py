@@ -39,7 +39,7 @@ def _load(case_file: Path, seed: int | None):
 
 @app.command()
 def solve(case_file: Path = typer.Argument(..., help="case YAML"),
-          method: str = typer.Option("rrt", help="ring, linear, rrt or optimized"),
+          method: str = typer.Option("optimized", help="optimized (default), rrt (the seed's algorithm), linear or ring"),
           out: Optional[Path] = typer.Option(None, help="output directory (default out/<case>/<method>)"),
           seed: Optional[int] = typer.Option(None, help="override planner.seed"),
           dose: bool = typer.Option(True, help="optimize dwell times and evaluate TG-43 dose")):
@@ -55,7 +55,9 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
         task = bar.add_task("preparing", total=None)
 
         def progress(kind, k, n, res):
-            if kind == "start":
+            if kind == "stage":
+                bar.update(task, description=str(res))
+            elif kind == "start":
                 bar.update(task, description="planning channels", total=max(n, 1), completed=0)
             else:
                 bar.update(task, advance=1, description=f"segment {k + 1}/{n}: {res.status.value}")

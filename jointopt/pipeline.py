@@ -30,11 +30,14 @@ COVERAGE_GRID_MM = 1.0
 
 
 class _Timer:
-    def __init__(self):
+    def __init__(self, on_stage: Callable[[str], None] | None = None):
         self.timings: dict[str, float] = {}
+        self._on_stage = on_stage
 
     @contextmanager
     def stage(self, name: str):
+        if self._on_stage:
+            self._on_stage(name)
         t0 = time.perf_counter()
         try:
             yield
@@ -42,14 +45,16 @@ class _Timer:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
 
 
-def solve(case: Case, *, method: str = "rrt", out_dir: Path | None = None, dose: bool = True,
+def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None, dose: bool = True,
           progress: Callable[[str, int, int, object], None] | None = None) -> tuple[dict, Path | None]:
     """Plan one case with one method; returns ``(plan dict, output directory or None)``.
 
-    ``dose=False`` skips the dose stage (dwell times stay null), for geometry-only runs."""
+    ``dose=False`` skips the dose stage (dwell times stay null), for geometry-only runs. ``progress(kind, k, n,
+    obj)`` is called with ``("stage", 0, 0, name)`` when a stage starts, and for ``rrt`` with ``("start", 0,
+    n_segments, None)`` and ``("segment", k, n_segments, PlanResult)`` per segment."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-    timer = _Timer()
+    timer = _Timer((lambda name: progress("stage", 0, 0, name)) if progress else None)
     seed = case.planner.seed
     with timer.stage("environment"):
         env = build_environment(case, np.random.default_rng([seed, 1]))

@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """Per-stage wall time and peak memory of `jointopt solve` on gyn1, against the speed targets.
 
-Targets (2 cores): whole `--method rrt` solve < 20 s; median RRT time per channel < 0.5 s.
+Targets (2 cores): whole `--method rrt` solve < 20 s; median RRT time per channel < 0.5 s; whole
+`--method optimized` (the default) solve < 180 s.
 Usage: python scripts/bench.py [--method rrt] [--case cases/gyn1.yaml] [--no-dose]
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-TARGETS = {"rrt": {"total_s": 20.0, "median_channel_s": 0.5}}
+TARGETS = {"rrt": {"total_s": 20.0, "median_channel_s": 0.5}, "optimized": {"total_s": 180.0}}
 
 
 def main() -> int:
@@ -50,7 +51,10 @@ def main() -> int:
     ok = True
     tg = TARGETS.get(args.method)
     if tg:
-        for name, val, lim in (("total_s", total, tg["total_s"]), ("median_channel_s", med, tg["median_channel_s"])):
+        for name, val in (("total_s", total), ("median_channel_s", med)):
+            if name not in tg:
+                continue
+            lim = tg[name]
             flag = "ok" if val <= lim else "MISSED"
             ok &= val <= lim
             print(f"target {name}: {val:.2f} <= {lim} {flag}")
