@@ -12,16 +12,19 @@ from jointopt.compare import run_compare
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_TOL = {"segments": 1, "reached": 2, "dwell_positions": 6}
 #: coverage-radius tolerance (mm) per method: the RRT's paths vary across platforms, the baselines are exact
-CELL_TOL = {"ring": 0.5, "linear": 0.5, "rrt": 4.0}
+CELL_TOL = {"ring": 0.5, "linear": 0.5, "rrt": 4.0, "optimized": 4.0}
+#: dose-metric tolerances (percent points for V100, Gy for D90 / D2cc, fraction for the optimizer objective)
+DOSE_TOL = {"V100": 1.0, "D90": 0.15, "D2cc": 0.15, "objective": 0.01, "channels": 1}
 
 
 def main() -> None:
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        res = run_compare(load_case(ROOT / "cases" / "gyn1.yaml"), ["ring", "linear", "rrt"], Path(tmp))
+        res = run_compare(load_case(ROOT / "cases" / "gyn1.yaml"), ["ring", "linear", "rrt", "optimized"], Path(tmp))
     _write_counts(res["plans"]["rrt"])
     _write_table(res)
+    _write_dose(res)
 
 
 def _write_counts(plan) -> None:
@@ -47,6 +50,34 @@ def _write_table(res) -> None:
                                        "tolerance": CELL_TOL.get(m, 2.0)} for m in header[2:]}
     doc = {"cells": cells, "note": "gyn1 `jointopt compare` Table I (mm); written by scripts/update_golden.py; "
                                    "tolerances per method in CELL_TOL"}
+    path.write_text(json.dumps(doc, indent=1) + "\n")
+    print(f"wrote {path}")
+
+
+def _write_dose(res) -> None:
+    """tests/golden/gyn1.json: per method the dose optimizer's objective, each target's V100 / D90, each OAR's
+    D2cc and the channel count, each with its tolerance (kept from the existing file)."""
+    path = ROOT / "tests" / "golden" / "gyn1.json"
+    old = json.loads(path.read_text()).get("methods", {}) if path.exists() else {}
+
+    def cell(m, key, value, tol_key):
+        tol = old.get(m, {}).get(key, {}).get("tolerance", DOSE_TOL[tol_key])
+        return {"value": value, "tolerance": tol}
+
+    methods = {}
+    for m in ("rrt", "optimized"):
+        plan = res["plans"][m]
+        d = plan["dose"]
+        row = {"objective": cell(m, "objective", d["optimizer"]["objective"], "objective"),
+               "channels": cell(m, "channels", len(plan["channels"]), "channels")}
+        for name, t in d["targets"].items():
+            row[f"{name}.V100"] = cell(m, f"{name}.V100", t["V100"], "V100")
+            row[f"{name}.D90"] = cell(m, f"{name}.D90", t["D90"], "D90")
+        for name, o in d["oars"].items():
+            row[f"{name}.D2cc"] = cell(m, f"{name}.D2cc", o["D2cc"], "D2cc")
+        methods[m] = row
+    doc = {"methods": methods, "note": "gyn1 dose metrics (V100 %, D90 / D2cc Gy, objective = mean V100 fraction "
+                                       "of the dose-volume LP sequence); written by scripts/update_golden.py"}
     path.write_text(json.dumps(doc, indent=1) + "\n")
     print(f"wrote {path}")
 

@@ -75,12 +75,12 @@ def box_case(tmp_path):
 
 @pytest.fixture(scope="session")
 def gyn1_compare(tmp_path_factory):
-    """One `jointopt compare` run of gyn1 (ring, linear, rrt), shared by the end-to-end tests."""
+    """One `jointopt compare` run of gyn1 (ring, linear, rrt, optimized), shared by the end-to-end tests."""
     from jointopt.case import load_case
     from jointopt.compare import run_compare
 
     out = tmp_path_factory.mktemp("gyn1_compare")
-    return run_compare(load_case(GYN1), ["ring", "linear", "rrt"], out), out
+    return run_compare(load_case(GYN1), ["ring", "linear", "rrt", "optimized"], out), out
 
 
 @pytest.fixture(scope="session")

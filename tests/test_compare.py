@@ -66,3 +66,44 @@ def test_table_regression(gyn1_compare):
             else:
                 assert cell != "N/A", (key, m)
                 assert abs(float(cell) - g["value"]) <= g["tolerance"], (key, m, cell, g)
+
+
+DOSE_GOLDEN = json.loads((ROOT / "tests" / "golden" / "gyn1.json").read_text())
+
+
+@pytest.mark.slow
+def test_gyn1_dose_metrics_regression(gyn1_compare):
+    res, _ = gyn1_compare
+    for m, row in DOSE_GOLDEN["methods"].items():
+        plan = res["plans"][m]
+        d = plan["dose"]
+        got = {"objective": d["optimizer"]["objective"], "channels": len(plan["channels"])}
+        got.update({f"{n}.{k}": t[k] for n, t in d["targets"].items() for k in ("V100", "D90")})
+        got.update({f"{n}.D2cc": o["D2cc"] for n, o in d["oars"].items()})
+        assert set(got) == set(row), (m, sorted(got), sorted(row))
+        for key, g in row.items():
+            assert abs(got[key] - g["value"]) <= g["tolerance"], (m, key, got[key], g)
+
+
+@pytest.mark.slow
+def test_gyn1_optimized_beats_rrt(gyn1_compare):
+    """The issue's bar: same dose-volume optimizer on both layouts; optimized has no target with a lower V100 or
+    D90 and a higher V100 on at least one, every OAR within its D2cc limit, no coverage radius worse, every
+    channel verified, stage times recorded."""
+    res, _ = gyn1_compare
+    rrt, opt = res["plans"]["rrt"], res["plans"]["optimized"]
+    assert rrt["dose"]["optimizer"]["name"] == opt["dose"]["optimizer"]["name"] == "dose_volume"
+    better = False
+    for name, t in opt["dose"]["targets"].items():
+        r = rrt["dose"]["targets"][name]
+        assert t["V100"] >= r["V100"] - 1e-9 and t["D90"] >= r["D90"] - 1e-9, (name, t, r)
+        better |= t["V100"] > r["V100"] + 0.1
+    assert better
+    for plan in (rrt, opt):
+        assert all(o["within_limit"] for o in plan["dose"]["oars"].values())
+    for name, radii in opt["coverage"].items():
+        for n, v in radii.items():
+            ref = rrt["coverage"][name][n]
+            assert ref is None or (v is not None and v <= ref + 1e-9), (name, n, v, ref)
+    assert opt["verification"]["passed"]
+    assert {"channels", "refine", "dose"} <= set(opt["timings_s"])
