@@ -106,7 +106,7 @@ def _print_plan(plan: dict) -> None:
 
 @app.command()
 def compare(case_file: Path = typer.Argument(..., help="case YAML"),
-            methods: str = typer.Option("ring,linear,rrt", help="comma-separated subset of ring, linear, rrt, optimized"),
+            methods: str = typer.Option("ring,linear,rrt,optimized", help="comma-separated subset of ring, linear, rrt, optimized"),
             out: Path = typer.Option(Path("out"), help="output root: plans in OUT/<case>/<method>/, the "
                                                        "comparison in OUT/<case>/compare/"),
             seed: Optional[int] = typer.Option(None, help="override planner.seed")):
