@@ -207,9 +207,10 @@ def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = 6, epsilon_time: f
 
 
 def _covered(problem: DVProblem, t: np.ndarray) -> list[np.ndarray]:
-    """Target points covered at ``t`` with the LPs' margin (these stay covered in the next LP)."""
-    m = problem.margin
-    return [(A @ t) >= p * (1 + m) for A, p in zip(problem.target_rates, problem.prescription_gy)]
+    """Target points covered at ``t`` as :func:`evaluate` counts them (d >= p); they stay covered in the next LP
+    (which asks for the margin on top: a point the LP left a round-off below ``p (1 + margin)`` is kept too,
+    otherwise the polish could lose it and be rejected for it)."""
+    return [(A @ t) >= p for A, p in zip(problem.target_rates, problem.prescription_gy)]
 
 
 def _floors(problem: DVProblem, t: np.ndarray) -> list[tuple[np.ndarray, float]]:
