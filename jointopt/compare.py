@@ -155,6 +155,16 @@ def dose_table(case, plans):
     return h, body
 
 
+def dose_metrics(plan: dict) -> dict[str, float]:
+    """A plan's headline dose numbers, flat: the dose optimizer's ``objective``, ``channels``, and
+    ``<target>.V100`` / ``<target>.D90`` / ``<oar>.D2cc`` (the keys of tests/golden/gyn1.json)."""
+    d = plan["dose"]
+    out = {"objective": d["optimizer"]["objective"], "channels": len(plan["channels"])}
+    out.update({f"{n}.{k}": t[k] for n, t in d["targets"].items() for k in ("V100", "D90")})
+    out.update({f"{n}.D2cc": o["D2cc"] for n, o in d["oars"].items()})
+    return out
+
+
 def _coverage_plots(case, plans, out_dir: Path):
     deltas = np.linspace(0, 120, 481)
     for t in case.targets:

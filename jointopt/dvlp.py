@@ -142,8 +142,11 @@ def evaluate(problem: DVProblem, t: np.ndarray) -> tuple[float, np.ndarray, bool
 
 def d90_gy(problem: DVProblem, t: np.ndarray) -> np.ndarray:
     """Each target's D90 (Gy) at ``t``, with the dose-volume histogram's convention."""
-    return np.array([dose_at_volume(A @ t, vol, percent=90.0) if len(vol) else np.inf
-                     for A, vol in zip(problem.target_rates, problem.target_volumes_cm3)])
+    return np.array([_d90(A @ t, vol) for A, vol in zip(problem.target_rates, problem.target_volumes_cm3)])
+
+
+def _d90(dose_gy: np.ndarray, vol: np.ndarray) -> float:
+    return dose_at_volume(dose_gy, vol, percent=90.0) if len(vol) else np.inf
 
 
 def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = 6, epsilon_time: float = 1e-5,
@@ -216,8 +219,9 @@ def _covered(problem: DVProblem, t: np.ndarray) -> list[np.ndarray]:
 def _floors(problem: DVProblem, t: np.ndarray) -> list[tuple[np.ndarray, float]]:
     """Per target: the points at or above its D90 at ``t`` and that D90 (they stay at or above it)."""
     out = []
-    for A, f in zip(problem.target_rates, d90_gy(problem, t)):
+    for A, vol in zip(problem.target_rates, problem.target_volumes_cm3):
         d = A @ t
+        f = _d90(d, vol)
         out.append((d >= f, float(f)))
     return out
 
@@ -351,8 +355,6 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
         # the "keep" rows may have become infeasible through the released sets: drop them once
         if any(g[0] == "keep" for g in groups) and escalate == 0:
             return _hard_lp(problem, t_ref, [np.zeros_like(h) for h in hard_cover], epsilon_time)
-        if floors is not None:
-            return None
         return None
     y = np.asarray(res.ineqlin.marginals)
     duals, pos = {}, 0

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from jointopt.case import load_case
-from jointopt.compare import run_compare
+from jointopt.compare import dose_metrics, run_compare
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_TOL = {"segments": 1, "reached": 2, "dwell_positions": 6}
@@ -60,22 +60,12 @@ def _write_dose(res) -> None:
     path = ROOT / "tests" / "golden" / "gyn1.json"
     old = json.loads(path.read_text()).get("methods", {}) if path.exists() else {}
 
-    def cell(m, key, value, tol_key):
-        tol = old.get(m, {}).get(key, {}).get("tolerance", DOSE_TOL[tol_key])
-        return {"value": value, "tolerance": tol}
+    def tolerance(m, key):
+        kind = key.rsplit(".", 1)[-1]  # V100, D90, D2cc, objective, channels
+        return old.get(m, {}).get(key, {}).get("tolerance", DOSE_TOL[kind])
 
-    methods = {}
-    for m in ("rrt", "optimized"):
-        plan = res["plans"][m]
-        d = plan["dose"]
-        row = {"objective": cell(m, "objective", d["optimizer"]["objective"], "objective"),
-               "channels": cell(m, "channels", len(plan["channels"]), "channels")}
-        for name, t in d["targets"].items():
-            row[f"{name}.V100"] = cell(m, f"{name}.V100", t["V100"], "V100")
-            row[f"{name}.D90"] = cell(m, f"{name}.D90", t["D90"], "D90")
-        for name, o in d["oars"].items():
-            row[f"{name}.D2cc"] = cell(m, f"{name}.D2cc", o["D2cc"], "D2cc")
-        methods[m] = row
+    methods = {m: {k: {"value": v, "tolerance": tolerance(m, k)} for k, v in dose_metrics(res["plans"][m]).items()}
+               for m in ("rrt", "optimized")}
     doc = {"methods": methods, "note": "gyn1 dose metrics (V100 %, D90 / D2cc Gy, objective = mean V100 fraction "
                                        "of the dose-volume LP sequence); written by scripts/update_golden.py"}
     path.write_text(json.dumps(doc, indent=1) + "\n")

@@ -73,6 +73,19 @@ def box_case(tmp_path):
     return write_case(tmp_path, implant=implant, targets={"tumor": (target, 7.0)})
 
 
+@pytest.fixture(scope="module")
+def open_box(tmp_path_factory):
+    """An open 40 x 40 x 60 mm box implant (base z = 0) with a small target beside its +x wall, and its planning
+    environment (the planner and refinement conformance cases)."""
+    from jointopt.case import load_case
+    from jointopt.planning import build_environment
+
+    tmp = tmp_path_factory.mktemp("open_box")
+    target = box_mesh([5, 10, 10], [25, 0, 40])
+    case = load_case(write_case(tmp, implant=box_mesh([40, 40, 60], [0, 0, 30]), targets={"t": (target, 7.0)}))
+    return case, build_environment(case, np.random.default_rng(0))
+
+
 @pytest.fixture(scope="session")
 def gyn1_compare(tmp_path_factory):
     """One `jointopt compare` run of gyn1 (ring, linear, rrt, optimized), shared by the end-to-end tests."""

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from jointopt.case import load_case
+from jointopt.compare import dose_metrics
 from jointopt.evaluate import coverage_radii, grid_points_in_mesh
 
 from conftest import GYN1, ROOT
@@ -75,11 +76,7 @@ DOSE_GOLDEN = json.loads((ROOT / "tests" / "golden" / "gyn1.json").read_text())
 def test_gyn1_dose_metrics_regression(gyn1_compare):
     res, _ = gyn1_compare
     for m, row in DOSE_GOLDEN["methods"].items():
-        plan = res["plans"][m]
-        d = plan["dose"]
-        got = {"objective": d["optimizer"]["objective"], "channels": len(plan["channels"])}
-        got.update({f"{n}.{k}": t[k] for n, t in d["targets"].items() for k in ("V100", "D90")})
-        got.update({f"{n}.D2cc": o["D2cc"] for n, o in d["oars"].items()})
+        got = dose_metrics(res["plans"][m])
         assert set(got) == set(row), (m, sorted(got), sorted(row))
         for key, g in row.items():
             assert abs(got[key] - g["value"]) <= g["tolerance"], (m, key, got[key], g)

@@ -38,14 +38,6 @@ def _segment(start, tip, step=5.0):
 
 
 @pytest.fixture(scope="module")
-def open_box(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("open")
-    target = box_mesh([5, 10, 10], [25, 0, 40])
-    case = load_case(write_case(tmp, implant=box_mesh([40, 40, 60], [0, 0, 30]), targets={"t": (target, 7.0)}))
-    return case, build_environment(case, np.random.default_rng(0))
-
-
-@pytest.fixture(scope="module")
 def walled_box(tmp_path_factory):
     """A void slab spans the cross-section between the base and the segment, leaving 1 mm gaps: no channel
     can pass with 2.25 mm clearance."""

@@ -23,7 +23,7 @@ from jointopt.records import ArcPiece, DwellSegment  # noqa: E402
 from jointopt.refine import RefineOptions, RefineResult, _Grid, refine_channel, refine_channels  # noqa: E402
 from jointopt.status import Status  # noqa: E402
 
-from conftest import GYN1, box_mesh, write_case  # noqa: E402
+from conftest import GYN1  # noqa: E402
 
 R_MIN = 10.0
 
@@ -73,15 +73,6 @@ def _verified(case, channels, fixed_axes=()):
             if d < case.channel.separation_mm - 1e-3:
                 viol.append(f"channel {c.id}: {d:.4f} mm from a fixed axis")
     return viol, checks
-
-
-@pytest.fixture(scope="module")
-def open_box(tmp_path_factory):
-    """An open 40 x 40 x 60 mm box (base z = 0), entry disk radius 8 mm at the origin."""
-    tmp = tmp_path_factory.mktemp("refine_open")
-    target = box_mesh([5, 10, 10], [25, 0, 40])
-    case = load_case(write_case(tmp, implant=box_mesh([40, 40, 60], [0, 0, 30]), targets={"t": (target, 7.0)}))
-    return case, build_environment(case, np.random.default_rng(0))
 
 
 @pytest.fixture(scope="module")

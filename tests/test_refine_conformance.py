@@ -7,29 +7,18 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from jointopt.case import load_case  # noqa: E402
 from jointopt.evaluate import verify_channels  # noqa: E402
 from jointopt.export import channel_dict  # noqa: E402
-from jointopt.planning import build_environment  # noqa: E402
 from jointopt.refine import RefineOptions, refine_channel  # noqa: E402
 
-from conftest import box_mesh, write_case  # noqa: E402
 from test_conformance_planners import _arc_rrt, _segment  # noqa: E402
-
-
-@pytest.fixture(scope="module")
-def box(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("refine")
-    target = box_mesh([5, 10, 10], [25, 0, 40])
-    case = load_case(write_case(tmp, implant=box_mesh([40, 40, 60], [0, 0, 30]), targets={"t": (target, 7.0)}))
-    return case, build_environment(case, np.random.default_rng(0))
 
 
 FAST = RefineOptions(time_limit_s=20.0, max_rounds=2)
 
 
-def test_straight_corridor_gives_a_straight_channel(box):
-    case, env = box
+def test_straight_corridor_gives_a_straight_channel(open_box):
+    case, env = open_box
     seg = _segment([0, 0, 30], [0, 0, 45])
     rrt = _arc_rrt(case, env, seg, 3).channel
     res = refine_channel(case, env, rrt, seg, [], options=FAST)
@@ -42,8 +31,8 @@ def test_straight_corridor_gives_a_straight_channel(box):
     assert ch.length_mm <= rrt.length_mm + 1e-6
 
 
-def test_required_bend_keeps_the_minimum_radius(box):
-    case, env = box
+def test_required_bend_keeps_the_minimum_radius(open_box):
+    case, env = open_box
     seg = _segment([-5, 0, 45], [10, 0, 45])
     rrt = _arc_rrt(case, env, seg, 1).channel
     res = refine_channel(case, env, rrt, seg, [], options=FAST)
@@ -52,8 +41,8 @@ def test_required_bend_keeps_the_minimum_radius(box):
     assert checks[0].min_bend_radius_mm >= case.channel.min_bend_radius_mm * (1 - 1e-3)
 
 
-def test_impossible_clearance_is_a_status(box):
-    case, env = box
+def test_impossible_clearance_is_a_status(open_box):
+    case, env = open_box
     seg = _segment([0, 0, 30], [0, 0, 45])
     rrt = _arc_rrt(case, env, seg, 3).channel
     res = refine_channel(case, env, rrt, seg, [], options=RefineOptions(extra_clearance_mm=30.0, time_limit_s=10.0,
