@@ -3,14 +3,12 @@ from __future__ import annotations
 
 import csv
 import io
-import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from .outdir import OutputTarget, check_target, staged_output
 from .evaluate import COVERAGE_NS, coverage_curve, grid_points_in_mesh
 from .pipeline import COVERAGE_GRID_MM, solve
 from .plots import plot_coverage, plot_dvh, plot_layout
@@ -18,22 +16,25 @@ from .plots import plot_coverage, plot_dvh, plot_layout
 CURVE_NS = (1, 12)
 
 
-def run_compare(case, methods, out_root: Path, progress=None) -> dict:
+def run_compare(case, methods, out_root: Path, progress=None, *, force: bool = False) -> dict:
     """Solve ``case`` with each method (plans in ``out_root/<case>/<method>/``) and write the comparison to
-    ``out_root/<case>/compare/`` atomically. Returns ``{"plans", "table_md", "table_rows", "dir"}``."""
+    ``out_root/<case>/compare/``, each through the one output writer (:mod:`jointopt.outdir`: every
+    destination is checked before the first solve, so a refusal costs no planning time).
+    Returns ``{"plans", "table_md", "table_rows", "dir"}``."""
     out_root = Path(out_root)
+    plan_targets = {m: OutputTarget(out_root / case.name / m, "plan", case.name, m, force) for m in methods}
+    target = OutputTarget(out_root / case.name / "compare", "compare", case.name, "", force)
+    for t in (*plan_targets.values(), target):
+        check_target(t)
     plans = {}
     for m in methods:
         t0 = time.perf_counter()
-        plan, _ = solve(case, method=m, out_dir=out_root / case.name / m)
+        plan, _ = solve(case, method=m, out_dir=plan_targets[m].path, force=force)
         plan["_wall_s"] = time.perf_counter() - t0
         plans[m] = plan
         if progress:
             progress(m, plan)
-    final = out_root / case.name / "compare"
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".compare.", dir=final.parent))
-    try:
+    with staged_output(target) as tmp:
         rows, header = coverage_table(case, plans)
         md = _markdown(case, plans, rows, header)
         (tmp / "table1.md").write_text(md)
@@ -48,15 +49,7 @@ def run_compare(case, methods, out_root: Path, progress=None) -> dict:
                         title=f"{case.name}: {m} ({plan['stats']['dwell_positions']} dwell positions)")
         if any(p.get("dose") for p in plans.values()):
             _dose_outputs(case, plans, tmp)
-        if final.exists():
-            old = final.with_name(f".compare.old.{os.getpid()}")
-            os.replace(final, old)
-            shutil.rmtree(old, ignore_errors=True)
-        os.replace(tmp, final)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return {"plans": plans, "table_md": md, "table_rows": rows, "header": header, "dir": final}
+    return {"plans": plans, "table_md": md, "table_rows": rows, "header": header, "dir": target.path}
 
 
 def coverage_table(case, plans: dict) -> tuple[list[list[str]], list[str]]:

@@ -1,19 +1,9 @@
-"""Outputs: plan.json (schema ``jointopt.plan/1``, see docs/plan-format.md), the printable implant, the channel
-meshes and summary.md, written atomically (a failed run leaves no half-written output directory)."""
+"""Plan records for plan.json (schema ``jointopt.plan/1``, see docs/plan-format.md) and summary.md. Files are
+written by :mod:`jointopt.outdir` (atomic, never deletes a foreign file); the printable implant by
+:mod:`jointopt.printable`."""
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import tempfile
-from pathlib import Path
-
-import igl
 import numpy as np
-import trimesh
-
-from .constants import LUMEN_BASE_OVERSHOOT_MM
-from .meshops import carve, lumen_manifold, to_stl_ready
 
 PLAN_SCHEMA = "jointopt.plan/1"
 
@@ -44,56 +34,10 @@ def _finite_or_none(x):
     return float(x) if np.isfinite(x) else None
 
 
-def build_printable(implant: trimesh.Trimesh, channels, diameter_mm: float):
-    """Implant minus every lumen, the union of the lumens, and checks: watertight, and each lumen open (every
-    axis point, from the entry through the base to the tip, lies outside the printed body).
-
-    Returns ``(carved, lumens_mesh, report)``."""
-    lumens = [lumen_manifold(c.axis_mm, diameter_mm, base_overshoot_mm=LUMEN_BASE_OVERSHOOT_MM) for c in channels]
-    carved = carve(implant, lumens)
-    import manifold3d
-
-    union = manifold3d.Manifold.batch_boolean(lumens, manifold3d.OpType.Add) if lumens else None
-    lumens_mesh = to_stl_ready(union) if union is not None else trimesh.Trimesh()
-    report = {"watertight": bool(carved.is_watertight), "volume_mm3": float(carved.volume),
-              "implant_volume_mm3": float(implant.volume), "lumens_open": []}
-    V = np.asarray(carved.vertices, dtype=np.float64)
-    F = np.asarray(carved.faces, dtype=np.int64)
-    for c in channels:
-        axis = np.asarray(c.axis_mm)
-        t0 = (axis[1] - axis[0]) / np.linalg.norm(axis[1] - axis[0])
-        probe = np.vstack([axis[0] - 0.5 * t0, axis])  # just outside the base, then the whole axis
-        w = np.asarray(igl.fast_winding_number(V, F, probe)) if len(F) else np.zeros(len(probe))
-        report["lumens_open"].append(bool(np.all(w < 0.5)))
-    return carved, lumens_mesh, report
-
-
-def write_outputs(out_dir: Path, plan: dict, files: dict[str, object], summary_md: str) -> Path:
-    """Write plan.json, meshes (trimesh objects, by file name) and summary.md into ``out_dir`` atomically:
-    everything goes to a temporary sibling directory that replaces ``out_dir`` only when complete."""
-    out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
-        for name, mesh in files.items():
-            mesh.export(tmp / name)
-        (tmp / "summary.md").write_text(summary_md)
-        (tmp / "plan.json").write_text(json.dumps(plan, indent=1, allow_nan=False))
-        old = None
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old.{os.getpid()}")
-            os.replace(out_dir, old)
-        os.replace(tmp, out_dir)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return out_dir
-
-
 def summary_markdown(plan: dict) -> str:
     lines = [f"# {plan['case']['name']} — method `{plan['method']}`", ""]
+    if plan.get("status") == "failed":
+        lines += ["**PLAN FAILED** (do not use it):", ""] + [f"- {r}" for r in plan.get("failures", [])] + [""]
     st = plan["stats"]
     lines += [f"- segments: {st['segments']}, reached: {st['reached']}, dwell positions: {st['dwell_positions']}",
               f"- total wall time: {sum(plan['timings_s'].values()):.2f} s", ""]
@@ -122,8 +66,17 @@ def summary_markdown(plan: dict) -> str:
                      f"{n_rep} kept their RRT path")
     if plan.get("printable"):
         p = plan["printable"]
-        lines += [f"- printable implant: watertight = {p['watertight']}, lumens open = "
-                  f"{sum(p['lumens_open'])}/{len(p['lumens_open'])}", ""]
+        lines += ["", "## Printing", ""]
+        for name, rec in p["files"].items():
+            state = "passed" if rec["passed"] else "FAILED: " + "; ".join(rec["problems"])
+            extra = (f", lumens open {sum(rec['lumens_open'])}/{len(rec['lumens_open'])}"
+                     if "lumens_open" in rec else "")
+            lines.append(f"- `{name}` reloaded from disk: {state} (watertight {rec.get('watertight')}, "
+                         f"{rec.get('bodies')} bod{'y' if rec.get('bodies') == 1 else 'ies'}, volume "
+                         f"{rec.get('volume_mm3', 0):.1f} mm^3{extra})")
+        if p.get("orientation"):
+            lines.append(f"- {p['orientation']['guidance']}")
+        lines.append("")
     lines += ["| channel | segment | length (mm) | min bend radius (mm) | min clearance (mm) | dwells |",
               "|---:|---:|---:|---:|---:|---:|"]
     for c in plan["channels"]:

@@ -4,6 +4,8 @@ load_case -> build_environment -> generate_candidates -> plan_layout (method) ->
 """
 from __future__ import annotations
 
+import json
+import tempfile
 import time
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,7 +17,10 @@ from .candidates import generate_candidates
 from .dosimetry import plan_dose
 from .case import Case, case_summary
 from .evaluate import COVERAGE_NS, coverage_radii, grid_points_in_mesh, verify_channels
-from .export import PLAN_SCHEMA, build_printable, channel_dict, segment_dict, summary_markdown, write_outputs
+from .export import PLAN_SCHEMA, channel_dict, segment_dict, summary_markdown
+from .outdir import OutputTarget, check_target, staged_output
+from .printable import (CHANNELS_STL, IMPLANT_3MF, IMPLANT_STL, build_printable, check_written, print_orientation,
+                        write_printable)
 from .planning import build_environment
 from .planning.layout import plan_layout
 from .baselines import plan_linear, plan_ring
@@ -24,6 +29,11 @@ from .joint import plan_optimized
 METHODS = ("ring", "linear", "rrt", "optimized")
 #: methods whose channels are printed into the implant (and so must pass verification)
 PRINTED = ("linear", "rrt", "optimized")
+
+#: a clearance grid error above this many grid spacings fails the plan (inside/outside is broken), above
+#: GRID_ERROR_WARN_SPACINGS it is reported in the notes
+GRID_ERROR_MAX_SPACINGS = 1.0
+GRID_ERROR_WARN_SPACINGS = 0.5
 
 #: target grid for the coverage metric (mm)
 COVERAGE_GRID_MM = 1.0
@@ -46,14 +56,23 @@ class _Timer:
 
 
 def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None, dose: bool = True,
-          progress: Callable[[str, int, int, object], None] | None = None) -> tuple[dict, Path | None]:
+          progress: Callable[[str, int, int, object], None] | None = None,
+          force: bool = False) -> tuple[dict, Path | None]:
     """Plan one case with one method; returns ``(plan dict, output directory or None)``.
+
+    ``out_dir`` is written by :func:`jointopt.outdir.staged_output` (refused before any work if it holds files
+    jointopt did not write; ``force`` replaces only jointopt's own files there). The printable implant is
+    always written (to a temporary directory without ``out_dir``) and checked as written. ``plan["status"]``
+    is ``"ok"`` or ``"failed"`` with ``plan["failures"]`` (one line each).
 
     ``dose=False`` skips the dose stage (dwell times stay null), for geometry-only runs. ``progress(kind, k, n,
     obj)`` is called with ``("stage", 0, 0, name)`` when a stage starts, and for ``rrt`` with ``("start", 0,
     n_segments, None)`` and ``("segment", k, n_segments, PlanResult)`` per segment."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    target = OutputTarget(Path(out_dir), "plan", case.name, method, force) if out_dir is not None else None
+    if target is not None:
+        check_target(target)  # refuse before any work is done
     timer = _Timer((lambda name: progress("stage", 0, 0, name)) if progress else None)
     seed = case.planner.seed
     with timer.stage("environment"):
@@ -81,7 +100,7 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
     if method == "optimized":
         plan["selection"] = sel_record
         plan["refinement"] = refine_record
-    carved = lumens = None
+    printable = None
     if method in PRINTED:
         with timer.stage("verify"):
             viol, checks = verify_channels(case, plan["channels"])
@@ -91,9 +110,8 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
                 c["min_clearance_mm"] = by_id[c["id"]].min_clearance_mm
         plan["verification"] = {"passed": not viol, "violations": viol}
         with timer.stage("implant"):
-            carved, lumens, report = build_printable(case.implant.to_trimesh(), layout.channels,
-                                                     case.channel.diameter_mm)
-        plan["printable"] = report
+            printable = build_printable(case.implant.to_trimesh(), [c.axis_mm for c in layout.channels],
+                                        case.channel.diameter_mm)
     else:
         plan["verification"] = {"passed": None, "violations": [],
                                 "note": "applicator channels are not printed; the implant rules do not apply"}
@@ -106,17 +124,29 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
         if times is not None:
             for c, t in zip(plan["channels"], times):
                 c["dwell_times_s"] = [float(x) for x in t]
-    plan["timings_s"] = dict(timer.timings)
     written = None
-    if out_dir is not None:
-        files = {}
-        if carved is not None:
-            files["implant.stl"] = carved
-        if layout.channels and lumens is not None:
-            files["channels.stl"] = lumens
-        plan["artifacts"] = {"implant_mesh": "implant.stl" if "implant.stl" in files else None,
-                             "channels_mesh": "channels.stl" if "channels.stl" in files else None}
-        written = write_outputs(out_dir, plan, files, summary_markdown(plan))
+    with (staged_output(target) if target is not None else tempfile.TemporaryDirectory()) as stage:
+        stage = Path(stage)
+        names = []
+        if printable is not None:
+            with timer.stage("write"):
+                names = write_printable(printable, stage)
+                plan["printable"] = check_written(printable, stage, names, [c.axis_mm for c in layout.channels],
+                                                  [c.id for c in layout.channels])
+                plan["printable"]["orientation"] = print_orientation(case.entry)
+        plan["artifacts"] = {"implant_mesh": IMPLANT_STL if IMPLANT_STL in names else None,
+                             "implant_3mf": IMPLANT_3MF if IMPLANT_3MF in names else None,
+                             "channels_mesh": CHANNELS_STL if CHANNELS_STL in names else None}
+        plan["status"], plan["failures"] = plan_status(case, method, plan, env)
+        warn = GRID_ERROR_WARN_SPACINGS * case.planner.sdf_spacing_mm
+        if env.field.error_mm > warn and plan["status"] == "ok":
+            plan["notes"].append(f"clearance grid error {env.field.error_mm:.2f} mm is large (over {warn:.2f} mm); "
+                                 f"channels keep that much extra clearance")
+        plan["timings_s"] = dict(timer.timings)
+        if target is not None:
+            (stage / "summary.md").write_text(summary_markdown(plan))
+            (stage / "plan.json").write_text(json.dumps(plan, indent=1, allow_nan=False))
+            written = target.path
     return plan, written
 
 
@@ -167,11 +197,34 @@ def _plan_dict(case: Case, method: str, layout, cands, env, timer) -> dict:
         "channels": [channel_dict(c) for c in layout.channels],
         "segments": [segment_dict(s) for s in layout.segments],
         "unreached": [{"segment": int(s), "reason": r} for s, r in layout.unreached],
-        "notes": list(layout.notes),
+        "notes": [*case.notes, *layout.notes],
         "planner": [{"segment": int(s.id), "status": r.status.value, "iterations": r.iterations,
                      "time_s": r.time_s, "tree_size": r.tree_size}
                     for s, r in zip(layout.segments, layout.plan_results)],
         "coverage": {},
-        "artifacts": {"implant_mesh": "implant.stl", "channels_mesh": "channels.stl"},
+        "artifacts": {},
         "timings_s": {},
     }
+
+
+def plan_status(case: Case, method: str, plan: dict, env) -> tuple[str, list[str]]:
+    """``("ok", [])`` or ``("failed", reasons)``: a plan that places no dwell position, a clearance grid whose
+    error (and so the planner's margin) is unusually large, a rule violation, or a printable file that failed
+    its check is a failure the user must see (exit code 3 from the CLI), not a quiet empty plan."""
+    reasons: list[str] = []
+    if plan["stats"]["dwell_positions"] == 0:
+        reasons.append("no dwell position placed: no candidate segment was reached by a channel"
+                       + ("" if plan["stats"]["segments"] else " (no candidate segment was found)"))
+    limit = GRID_ERROR_MAX_SPACINGS * case.planner.sdf_spacing_mm
+    if env.field.error_mm > limit:
+        reasons.append(f"clearance grid error {env.field.error_mm:.2f} mm exceeds {limit:.2f} mm "
+                       f"({GRID_ERROR_MAX_SPACINGS:g} x planner.sdf_spacing_mm): the implant mesh is likely broken "
+                       f"(inside/outside ambiguous); the planner's margin {env.margin_mm:.2f} mm would be meaningless")
+    if method in PRINTED and plan["verification"]["passed"] is False:
+        reasons.append(f"{len(plan['verification']['violations'])} rule violation(s) in the channels")
+    pr = plan.get("printable")
+    if pr is not None and not pr["passed"]:
+        for name, rec in pr["files"].items():
+            if not rec["passed"]:
+                reasons.append(f"{name} as written: " + "; ".join(rec["problems"]))
+    return ("failed" if reasons else "ok"), reasons

@@ -33,5 +33,10 @@ class CaseError(JointoptError):
     """Bad input: the message is one line naming the field and what was expected (exit code 2)."""
 
 
+class OutputError(CaseError):
+    """An output path jointopt must not write to (it would delete or overwrite a file jointopt did not write);
+    exit code 2, like every other bad input."""
+
+
 class SolverError(JointoptError):
     """A solver crashed (not: it found the problem infeasible)."""

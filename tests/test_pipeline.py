@@ -28,7 +28,8 @@ def gyn1_plan(gyn1_compare):
 
 def _check_plan(plan, written):
     assert plan["verification"]["passed"], plan["verification"]["violations"]
-    assert plan["printable"]["watertight"] and all(plan["printable"]["lumens_open"])
+    assert plan["status"] == "ok", plan["failures"]
+    assert plan["printable"]["passed"] and all(plan["printable"]["lumens_open"])
     for u in plan["unreached"]:
         assert u["reason"]
     if written is not None:
@@ -97,16 +98,16 @@ def test_other_anatomies_verify_and_print(which, tmp_path):
     assert plan["stats"]["segments"] >= 1
 
 
-def test_failed_run_leaves_no_output(tmp_path, monkeypatch):
+def test_failed_run_leaves_no_output(box_case, tmp_path, monkeypatch):
     """Atomic output: an exception while writing leaves neither the output nor a temporary directory."""
-    from jointopt import export
+    from jointopt import pipeline
 
     def boom(*a, **k):
         raise RuntimeError("disk full")
 
     out = tmp_path / "o" / "rrt"
-    monkeypatch.setattr(export.json, "dumps", boom)
+    monkeypatch.setattr(pipeline.json, "dumps", boom)
     with pytest.raises(RuntimeError):
-        export.write_outputs(out, {"x": 1}, {}, "summary")
+        solve(load_case(box_case), method="rrt", dose=False, out_dir=out)
     assert not out.exists()
     assert list((tmp_path / "o").iterdir()) == []

@@ -193,10 +193,20 @@ def _unsigned(P, V, F, ub) -> np.ndarray:
 
 
 def _signed_bounded(P, V, F, B, grid_shape) -> np.ndarray:
-    """Distance to a closed mesh, positive inside, exact within +-B, +-B beyond."""
+    """Distance to a closed mesh, positive inside, exact within +-B, +-B beyond.
+
+    The sign comes from the (fast) winding number, not the pseudonormal: next to the needle triangles that
+    booleans leave, pseudonormal signs flip (a measured grid error of 3.8 mm on one such implant); the winding
+    number does not depend on local normals. (libigl's own FAST_WINDING_NUMBER sign type also changes the
+    bounded distances by up to 0.03 mm, so the distance stays the pseudonormal query's and only the sign is
+    replaced.)"""
     d, *_ = igl.signed_distance(P, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
                                 lower_bound=-B, upper_bound=B)
     d = -np.asarray(d, dtype=float)
+    near = np.isfinite(d)
+    if near.any():
+        w = np.asarray(igl.fast_winding_number(V, F, np.ascontiguousarray(P[near])))
+        d[near] = np.where(w > 0.5, np.abs(d[near]), -np.abs(d[near]))
     far = ~np.isfinite(d)
     if far.any():
         if grid_shape is not None:

@@ -1,0 +1,217 @@
+"""The printable implant: the implant minus every lumen, made closed in the precision of the file format, written
+as STL (float32) and 3MF, and checked as written (the file is reloaded from disk and tested, not the mesh in
+memory).
+
+Why the cleaning: booleans leave edges of 1e-8 mm and needle triangles; STL stores float32 coordinates, whose
+rounding (3e-5 mm at 300 mm from the origin) merges such vertices or flips such triangles, and the file that
+reaches the printer is then not a closed volume. So before writing, edges and slivers thinner than
+``PRINT_WELD_TOLERANCE_MM`` (far below any printer's resolution) are collapsed by manifold3d, the vertices are
+snapped to float32, zero-volume shells are dropped, and manifold3d checks that the result is still an oriented
+2-manifold.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import igl
+import manifold3d
+import numpy as np
+import trimesh
+
+from .constants import LUMEN_BASE_OVERSHOOT_MM
+from .geometry import rotation_between
+from .meshops import lumen_manifold, to_manifold
+
+#: edges and slivers thinner than this are collapsed before float32 snapping (mm; 1 um)
+PRINT_WELD_TOLERANCE_MM = 1e-3
+#: a shell with less volume than this is a boolean leftover (two back-to-back faces), not a body (mm^3)
+MIN_SHELL_VOLUME_MM3 = 1e-3
+#: the written implant's volume may differ from the exact boolean's by this share (float32 rounding is ~1e-7)
+VOLUME_REL_TOL = 1e-4
+#: files of the printable implant, in the order they are written
+IMPLANT_STL, IMPLANT_3MF, CHANNELS_STL = "implant.stl", "implant.3mf", "channels.stl"
+
+
+@dataclass(frozen=True, slots=True)
+class Printable:
+    """The printable implant and the lumens, float32-exact, with what a file of each must measure."""
+
+    implant: trimesh.Trimesh  # implant minus every lumen
+    lumens: trimesh.Trimesh | None  # union of the lumens (None without channels)
+    implant_volume_mm3: float  # of the implant before carving
+    volume_mm3: float  # of the carved implant, exact boolean (float64)
+    lumens_volume_mm3: float
+    n_lumens: int
+    closed_in_float32: bool  # the cleaning produced a float32 mesh that manifold3d accepts as a 2-manifold
+
+
+def print_mesh(m: manifold3d.Manifold) -> tuple[trimesh.Trimesh, bool]:
+    """A float32-exact closed mesh of ``m`` (see the module docstring); returns ``(mesh, closed)``.
+
+    ``closed`` is False when the float32 mesh is not an oriented 2-manifold; the mesh returned is then the best
+    attempt and the file check reports the problem."""
+    m = m.simplify(PRINT_WELD_TOLERANCE_MM)
+    mesh = m.to_mesh64()
+    v = np.asarray(mesh.vert_properties)[:, :3].astype(np.float32)
+    uniq, inv = np.unique(v, axis=0, return_inverse=True)
+    tv = inv.reshape(-1)[np.asarray(mesh.tri_verts)]
+    keep = (tv[:, 0] != tv[:, 1]) & (tv[:, 1] != tv[:, 2]) & (tv[:, 0] != tv[:, 2])
+    snapped = manifold3d.Manifold(manifold3d.Mesh(vert_properties=uniq, tri_verts=tv[keep].astype(np.uint32)))
+    closed = snapped.status() == manifold3d.Error.NoError
+    if closed:
+        shells = [s for s in snapped.decompose() if abs(s.volume()) >= MIN_SHELL_VOLUME_MM3]
+        if len(shells) != len(snapped.decompose()):
+            snapped = manifold3d.Manifold.batch_boolean(shells, manifold3d.OpType.Add) if shells else manifold3d.Manifold()
+        out = snapped.to_mesh()
+        verts = np.asarray(out.vert_properties)[:, :3].astype(np.float64)
+        faces = np.asarray(out.tri_verts, dtype=np.int64)
+        closed = bool(np.all(verts == verts.astype(np.float32)))
+    else:
+        verts, faces = uniq.astype(np.float64), tv[keep].astype(np.int64)
+    return trimesh.Trimesh(verts, faces, process=False), closed
+
+
+def build_printable(implant: trimesh.Trimesh, axes_mm: list[np.ndarray], diameter_mm: float) -> Printable:
+    """Implant minus the lumen of every channel (axis ``(k, 3)`` mm, entry point first), ready to write."""
+    lumens = [lumen_manifold(a, diameter_mm, base_overshoot_mm=LUMEN_BASE_OVERSHOOT_MM) for a in axes_mm]
+    body = to_manifold(implant)
+    carved = manifold3d.Manifold.batch_boolean([body, *lumens], manifold3d.OpType.Subtract) if lumens else body
+    mesh, closed = print_mesh(carved)
+    union = manifold3d.Manifold.batch_boolean(lumens, manifold3d.OpType.Add) if lumens else None
+    lumens_mesh = None
+    if union is not None:
+        lumens_mesh, lumens_closed = print_mesh(union)
+        closed = closed and lumens_closed
+    return Printable(mesh, lumens_mesh, float(body.volume()), float(carved.volume()),
+                     float(union.volume()) if union is not None else 0.0, len(lumens), bool(closed))
+
+
+def write_printable(p: Printable, directory: Path) -> list[str]:
+    """Write implant.stl, implant.3mf (units mm, one object) and channels.stl into ``directory``; returns the
+    file names written."""
+    directory = Path(directory)
+    names = [IMPLANT_STL, IMPLANT_3MF]
+    p.implant.export(directory / IMPLANT_STL)
+    p.implant.export(directory / IMPLANT_3MF)
+    if p.lumens is not None:
+        p.lumens.export(directory / CHANNELS_STL)
+        names.append(CHANNELS_STL)
+    return names
+
+
+def _load(path: Path) -> trimesh.Trimesh:
+    """A mesh file as a client reads it: trimesh's default processing (vertices merged); a 3MF's objects
+    concatenated."""
+    loaded = trimesh.load(str(path))
+    if isinstance(loaded, trimesh.Scene):
+        geoms = list(loaded.dump())
+        objects = len(geoms)
+        mesh = trimesh.util.concatenate(geoms) if geoms else trimesh.Trimesh()
+        mesh.metadata["objects"] = objects
+        return mesh
+    return loaded
+
+
+def lumens_open(mesh: trimesh.Trimesh, axes_mm: list[np.ndarray]) -> list[bool]:
+    """For each channel axis: is every axis point (and a point just outside the base on the entry tangent)
+    outside the printed body (winding number < 1/2)?"""
+    V = np.asarray(mesh.vertices, dtype=np.float64)
+    F = np.asarray(mesh.faces, dtype=np.int64)
+    out = []
+    for axis in axes_mm:
+        axis = np.asarray(axis, dtype=float)
+        t0 = (axis[1] - axis[0]) / np.linalg.norm(axis[1] - axis[0])
+        probe = np.vstack([axis[0] - 0.5 * t0, axis])
+        w = np.asarray(igl.fast_winding_number(V, F, probe)) if len(F) else np.zeros(len(probe))
+        out.append(bool(np.all(w < 0.5)))
+    return out
+
+
+def check_mesh_file(path: Path, *, expected_bodies: int, expected_volume_mm3: float | None = None,
+                    open_axes_mm: list[np.ndarray] | None = None) -> dict:
+    """Reload a written mesh file and check it: closed (watertight), consistently wound, positive volume, the
+    expected number of bodies (shells), the volume of the exact boolean (within ``VOLUME_REL_TOL``), and every
+    lumen open (``open_axes_mm``). Returns a JSON-able record with ``passed`` and the reasons it failed."""
+    path = Path(path)
+    rec: dict = {"file": path.name, "bytes": path.stat().st_size}
+    problems: list[str] = []
+    try:
+        mesh = _load(path)
+    except Exception as exc:  # a file we cannot read back is a failed check, reported, not a crash
+        return {**rec, "passed": False, "problems": [f"cannot be read back ({type(exc).__name__}: {exc})"]}
+    rec["faces"] = int(len(mesh.faces))
+    rec["watertight"] = bool(mesh.is_watertight)
+    rec["winding_consistent"] = bool(mesh.is_winding_consistent)
+    rec["euler_number"] = int(mesh.euler_number) if len(mesh.faces) else 0
+    rec["volume_mm3"] = float(mesh.volume) if len(mesh.faces) else 0.0
+    rec["bodies"] = int(len(mesh.split(only_watertight=False))) if len(mesh.faces) else 0
+    if "objects" in mesh.metadata:
+        rec["objects"] = int(mesh.metadata["objects"])
+        if rec["objects"] != 1:
+            problems.append(f"{rec['objects']} objects, expected 1")
+    if not rec["watertight"]:
+        problems.append("not watertight")
+    if not rec["winding_consistent"]:
+        problems.append("inconsistent winding")
+    if rec["volume_mm3"] <= 0:
+        problems.append(f"volume {rec['volume_mm3']:.3g} mm^3 is not positive")
+    if rec["bodies"] != expected_bodies:
+        problems.append(f"{rec['bodies']} bodies, expected {expected_bodies}")
+    if expected_volume_mm3 is not None:
+        rec["expected_volume_mm3"] = float(expected_volume_mm3)
+        rel = abs(rec["volume_mm3"] - expected_volume_mm3) / max(abs(expected_volume_mm3), 1e-9)
+        if rel > VOLUME_REL_TOL:
+            problems.append(f"volume {rec['volume_mm3']:.1f} mm^3, expected {expected_volume_mm3:.1f} mm^3 "
+                            f"(implant minus lumens)")
+    if open_axes_mm is not None:
+        rec["lumens_open"] = lumens_open(mesh, open_axes_mm)
+        blocked = [i for i, ok in enumerate(rec["lumens_open"]) if not ok]
+        if blocked:
+            problems.append(f"lumen(s) {blocked} blocked")
+    rec["passed"] = not problems
+    rec["problems"] = problems
+    return rec
+
+
+def check_written(p: Printable, directory: Path, names: list[str], axes_mm: list[np.ndarray],
+                  channel_ids: list[int]) -> dict:
+    """The ``printable`` record of plan.json: every written file reloaded and checked."""
+    directory = Path(directory)
+    files = {}
+    for name in names:
+        if name == CHANNELS_STL:
+            files[name] = check_mesh_file(directory / name, expected_bodies=p.n_lumens,
+                                          expected_volume_mm3=p.lumens_volume_mm3)
+        else:
+            files[name] = check_mesh_file(directory / name, expected_bodies=1, expected_volume_mm3=p.volume_mm3,
+                                          open_axes_mm=axes_mm)
+    stl = files[IMPLANT_STL]
+    return {
+        "checked": "each file reloaded from disk (trimesh.load, default processing) and tested",
+        "passed": all(f["passed"] for f in files.values()),
+        "watertight": all(f.get("watertight", False) for f in files.values()),
+        "lumens_open": stl.get("lumens_open", []),
+        "channel_ids": [int(i) for i in channel_ids],
+        "volume_mm3": stl.get("volume_mm3"),
+        "implant_volume_mm3": p.implant_volume_mm3,
+        "lumens_volume_mm3": p.lumens_volume_mm3,
+        "files": files,
+    }
+
+
+#: what summary.md, plan.json and the README tell the person who prints the implant
+PRINT_GUIDANCE = ("print base-down (the flat entry face on the bed, the lumens opening onto it) and with NO "
+                  "supports: automatic supports fill the lumens (a slicer test found 12 of 12 FDM lumens filled); "
+                  "without supports every lumen stays open; check each lumen with a guide wire or the transfer "
+                  "tube before use")
+
+
+def print_orientation(entry) -> dict:
+    """The print orientation: base-down, i.e. the entry zone's inward normal along the printer's +z.
+
+    ``rotation_case_to_printer`` (3, 3) takes case-frame vectors to the printer frame (``R @ inward = +z``)."""
+    up = np.asarray(entry.inward, dtype=float)
+    rot = rotation_between(up, np.array([0.0, 0.0, 1.0]))
+    return {"bed_face": "entry base", "up_case_frame": up.tolist(),
+            "rotation_case_to_printer": np.round(rot, 12).tolist(), "supports": "none", "guidance": PRINT_GUIDANCE}
