@@ -1,4 +1,9 @@
-"""Command line: argv -> pipeline; exceptions -> exit codes (2 = bad input, 1 = verification failed)."""
+"""Command line: argv -> pipeline; exceptions -> exit codes.
+
+Exit codes: 0 = done; 1 = ``verify`` found a violated rule; 2 = bad input (case, plan file or output path; one
+line, nothing written); 3 = ``solve``/``compare`` wrote a plan whose status is "failed" (no dwell position, a
+broken clearance grid, a rule violation or a printable file that failed its check; the reasons are in
+plan.json and summary.md)."""
 from __future__ import annotations
 
 import json
@@ -11,12 +16,28 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from . import __version__
 from .status import CaseError
+
+#: exit code of a plan that was written but whose status is "failed"
+EXIT_PLAN_FAILED = 3
 
 app = typer.Typer(add_completion=False, no_args_is_help=True,
                   help="jointopt: customized 3D-printed brachytherapy implants with curvature-constrained channels.")
 console = Console()
 err_console = Console(stderr=True)
+
+
+def _version(value: bool):
+    if value:
+        console.print(f"jointopt {__version__}")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")):
+    """jointopt: customized 3D-printed brachytherapy implants with curvature-constrained channels."""
 
 
 def _fail(msg: str, code: int = 2):
@@ -42,14 +63,23 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
           method: str = typer.Option("optimized", help="optimized (default), rrt (the seed's algorithm), linear or ring"),
           out: Optional[Path] = typer.Option(None, help="output directory (default out/<case>/<method>)"),
           seed: Optional[int] = typer.Option(None, help="override planner.seed"),
-          dose: bool = typer.Option(True, help="optimize dwell times and evaluate TG-43 dose")):
-    """Plan channels for a case and write plan.json, implant.stl, channels.stl and summary.md."""
+          dose: bool = typer.Option(True, help="optimize dwell times and evaluate TG-43 dose"),
+          force: bool = typer.Option(False, "--force", help="replace jointopt's own files in --out even when other "
+                                                           "files are there (those are never touched)")):
+    """Plan channels for a case and write plan.json, implant.stl, implant.3mf, channels.stl and summary.md.
+
+    Exit code 3 when the plan is written but failed (reasons in plan.json and summary.md)."""
+    from .outdir import OutputTarget, check_target
     from .pipeline import METHODS, solve as run
 
     if method not in METHODS:
         _fail(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
     case = _load(case_file, seed)
     out_dir = out if out is not None else Path("out") / case.name / method
+    try:
+        check_target(OutputTarget(out_dir, "plan", case.name, method, force))
+    except CaseError as exc:
+        _fail(str(exc))
     with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=False) as bar:
         task = bar.add_task("preparing", total=None)
@@ -62,9 +92,16 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
             else:
                 bar.update(task, advance=1, description=f"segment {k + 1}/{n}: {res.status.value}")
 
-        plan, written = run(case, method=method, out_dir=out_dir, dose=dose, progress=progress)
+        try:
+            plan, written = run(case, method=method, out_dir=out_dir, dose=dose, progress=progress, force=force)
+        except CaseError as exc:
+            _fail(str(exc))
     _print_plan(plan)
     console.print(f"wrote {written}")
+    if plan["status"] == "failed":
+        for r in plan["failures"]:
+            err_console.print(f"plan failed: {r}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(EXIT_PLAN_FAILED)
 
 
 def _print_plan(plan: dict) -> None:
@@ -99,9 +136,12 @@ def _print_plan(plan: dict) -> None:
         console.print(f"dose: optimizer {d['optimizer']['status']} ({d['optimizer'].get('message', '')})", markup=False)
     v = plan.get("verification", {})
     ver = "not applicable" if v.get("passed") is None else ("passed" if v["passed"] else "FAILED")
-    pr = plan.get("printable") or {}
-    console.print(f"verification: {ver}; printable implant watertight: {pr.get('watertight', 'n/a')}; "
-                  f"time {sum(plan['timings_s'].values()):.1f} s")
+    pr = plan.get("printable")
+    printed = "n/a" if pr is None else ("passed" if pr["passed"] else "FAILED")
+    console.print(f"verification: {ver}; printable files checked as written: {printed}; "
+                  f"time {sum(plan['timings_s'].values()):.1f} s; status {plan['status']}")
+    if pr is not None:
+        console.print(pr["orientation"]["guidance"], markup=False, soft_wrap=True)
 
 
 @app.command()
@@ -109,8 +149,12 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
             methods: str = typer.Option("ring,linear,rrt,optimized", help="comma-separated subset of ring, linear, rrt, optimized"),
             out: Path = typer.Option(Path("out"), help="output root: plans in OUT/<case>/<method>/, the "
                                                        "comparison in OUT/<case>/compare/"),
-            seed: Optional[int] = typer.Option(None, help="override planner.seed")):
-    """Run several methods on one case; write the seed's Table I, coverage curves and layout pictures."""
+            seed: Optional[int] = typer.Option(None, help="override planner.seed"),
+            force: bool = typer.Option(False, "--force", help="replace jointopt's own files in the output "
+                                                             "directories even when other files are there")):
+    """Run several methods on one case; write the seed's Table I, coverage curves and layout pictures.
+
+    Exit code 3 when a printed method's plan failed (reasons in its plan.json)."""
     from .compare import run_compare
     from .pipeline import METHODS
 
@@ -120,8 +164,11 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
         _fail(f"--methods: expected a comma-separated subset of {', '.join(METHODS)}, got {methods!r}")
     case = _load(case_file, seed)
     with console.status("comparing") as st:
-        res = run_compare(case, names, out,
-                          progress=lambda m, p: st.update(f"{m} done ({sum(p['timings_s'].values()):.1f} s)"))
+        try:
+            res = run_compare(case, names, out, force=force,
+                              progress=lambda m, p: st.update(f"{m} done ({sum(p['timings_s'].values()):.1f} s)"))
+        except CaseError as exc:
+            _fail(str(exc))
     t = Table(title=f"{case.name}: minimum delta (mm) for Q(n, delta) = 100 %")
     for h in res["header"]:
         t.add_column(h, justify="right")
@@ -146,6 +193,12 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
             t2.add_row(*r)
         console.print(t2)
     console.print(f"wrote {res['dir']}")
+    failed = [m for m, p in res["plans"].items() if p["status"] == "failed"]
+    for m in failed:
+        err_console.print(f"plan failed: {m}: " + "; ".join(res["plans"][m]["failures"]), markup=False,
+                          highlight=False, soft_wrap=True)
+    if failed:
+        raise typer.Exit(EXIT_PLAN_FAILED)
 
 
 @app.command()

@@ -39,3 +39,21 @@ TIP_TO_FIRST_DWELL_MM = 2.5
 
 #: the lumen is extended this far outside the base along the entry tangent so the boolean opens it cleanly (mm)
 LUMEN_BASE_OVERSHOOT_MM = 2.0
+
+#: mesh cleaning on load (jointopt.case): vertices closer than this fraction of the mesh's bounding-box diagonal
+#: are welded into one (1e-6 mm on a 100 mm implant; float32 STL coordinates are ~1e-6 relative apart)
+MESH_WELD_TOLERANCE_REL = 1e-8
+#: a triangle whose smallest angle is below this is a sliver (needle or cap) and is repaired on load (deg)
+MESH_SLIVER_ANGLE_DEG = 1.0
+#: cleaning moves the surface at most this far: an edge collapsed is at most this long, an edge flip changes the
+#: surface by at most this much (mm; far below CT and printer resolution)
+MESH_CLEAN_TOLERANCE_MM = 1e-3
+#: a cleaned mesh must keep its volume within this relative tolerance, or the uncleaned mesh is kept
+MESH_CLEAN_VOLUME_REL = 1e-3
+
+#: default limits for a structure overlapping the implant (contours block of the case file): deeper or larger
+#: overlaps are refused, thinner ones are clipped to the implant's outside
+MAX_OVERLAP_DEPTH_MM = 1.5
+MAX_OVERLAP_PERCENT = 5.0
+#: pieces a clip leaves that are smaller than this are dropped (mm^3; zero-volume slivers of the boolean)
+CLIP_MIN_PIECE_MM3 = 1e-2

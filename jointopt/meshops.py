@@ -68,31 +68,222 @@ def lumen_manifold(axis_mm: np.ndarray, diameter_mm: float, *, base_overshoot_mm
     return manifold3d.Manifold.batch_boolean(hulls, manifold3d.OpType.Add)
 
 
-def carve(implant: trimesh.Trimesh, lumens: list[manifold3d.Manifold]) -> trimesh.Trimesh:
-    """Implant minus every lumen, ready for a float32 STL (see :func:`to_stl_ready`)."""
-    body = to_manifold(implant)
-    if lumens:
-        body = manifold3d.Manifold.batch_boolean([body, *lumens], manifold3d.OpType.Subtract)
-    return to_stl_ready(body)
+
+# --- mesh cleaning and clipping for case loading (pure functions; jointopt.case calls them) -------------------
 
 
-def to_stl_ready(m: manifold3d.Manifold) -> trimesh.Trimesh:
-    """A mesh that stays watertight after the float32 rounding of STL files.
+def triangle_min_angles_deg(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Smallest interior angle of each triangle (deg); 0 for a zero-area triangle."""
+    tri = np.asarray(vertices, dtype=float)[np.asarray(faces, dtype=np.int64)]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ang = trimesh.triangles.angles(tri)
+    return np.degrees(np.nan_to_num(ang, nan=0.0).min(axis=1)) if len(tri) else np.zeros(0)
 
-    Booleans leave edges of 1e-8 mm; STL stores float32 coordinates, which merges such vertices and breaks the
-    2-manifold. So snap the vertices to float32 first, merge coincident ones, drop the triangles that became
-    degenerate, and rebuild the manifold (manifold3d checks it is still an oriented 2-manifold). If it is not,
-    the unsnapped mesh is returned and the caller's watertight check reports the problem.
-    """
-    mesh = m.to_mesh64()
-    v = np.asarray(mesh.vert_properties)[:, :3].astype(np.float32)
-    uniq, inv = np.unique(v, axis=0, return_inverse=True)
-    tv = inv.reshape(-1)[np.asarray(mesh.tri_verts)]
-    keep = (tv[:, 0] != tv[:, 1]) & (tv[:, 1] != tv[:, 2]) & (tv[:, 0] != tv[:, 2])
-    snapped = manifold3d.Manifold(manifold3d.Mesh(vert_properties=uniq, tri_verts=tv[keep].astype(np.uint32)))
-    if snapped.status() != manifold3d.Error.NoError:
-        return from_manifold(m)
-    out = snapped.to_mesh()
-    return trimesh.Trimesh(np.asarray(out.vert_properties)[:, :3].astype(np.float64), np.asarray(out.tri_verts),
-                           process=False)
 
+def min_triangle_angle_deg(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Smallest interior angle over all triangles (deg); 180 for no triangles."""
+    a = triangle_min_angles_deg(vertices, faces)
+    return float(a.min()) if len(a) else 180.0
+
+
+def weld_vertices(vertices: np.ndarray, faces: np.ndarray, tolerance_mm: float):
+    """Merge vertices closer than ``tolerance_mm`` (each cluster onto its lowest-index vertex, which keeps its
+    position) and drop the triangles that lose a corner. Returns ``(vertices, faces, n_merged, n_dropped)``; the
+    input arrays themselves when nothing changes."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    pairs = cKDTree(v).query_pairs(tolerance_mm, output_type="ndarray") if tolerance_mm > 0 else np.zeros((0, 2))
+    rep = np.arange(len(v))
+    if len(pairs):
+        g = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v), len(v)))
+        _, label = connected_components(g, directed=False)
+        first = np.full(label.max() + 1, len(v))
+        np.minimum.at(first, label, np.arange(len(v)))
+        rep = first[label]
+    f2 = rep[f]
+    keep = (f2[:, 0] != f2[:, 1]) & (f2[:, 1] != f2[:, 2]) & (f2[:, 0] != f2[:, 2])
+    n_merged = int((rep != np.arange(len(v))).sum())
+    if n_merged == 0 and keep.all():
+        return vertices, faces, 0, 0
+    v3, f3 = _compact(v, f2[keep])
+    return v3, f3, n_merged, int((~keep).sum())
+
+
+def _compact(v: np.ndarray, f: np.ndarray):
+    used = np.unique(f)
+    new = np.full(len(v), -1, dtype=np.int64)
+    new[used] = np.arange(len(used))
+    return v[used], new[f]
+
+
+class _SliverRepair:
+    """Edge collapses and edge flips on a closed, oriented triangle mesh (half-edge map), each checked to keep
+    the surface a closed oriented 2-manifold and to move it at most ``tolerance_mm``."""
+
+    def __init__(self, vertices, faces, bound_deg: float, tolerance_mm: float):
+        self.V = np.array(vertices, dtype=float)
+        self.F = [list(map(int, t)) for t in np.asarray(faces)]
+        self.alive = np.ones(len(self.F), dtype=bool)
+        self.he: dict[tuple[int, int], int] = {}
+        self.vf: dict[int, set[int]] = {}
+        for fi, t in enumerate(self.F):
+            self._link(fi)
+        self.bound = bound_deg
+        self.tol = tolerance_mm
+        self.collapsed = 0
+        self.flipped = 0
+
+    def _link(self, fi):
+        t = self.F[fi]
+        for k in range(3):
+            self.he[(t[k], t[(k + 1) % 3])] = fi
+            self.vf.setdefault(t[k], set()).add(fi)
+
+    def _unlink(self, fi):
+        t = self.F[fi]
+        for k in range(3):
+            self.he.pop((t[k], t[(k + 1) % 3]), None)
+            self.vf[t[k]].discard(fi)
+
+    def _angle(self, t) -> float:
+        return float(triangle_min_angles_deg(self.V, np.asarray([t]))[0])
+
+    def _normal(self, t) -> np.ndarray:
+        a, b, c = self.V[t]
+        return np.cross(b - a, c - a)
+
+    def repair(self, max_passes: int = 20) -> None:
+        for _ in range(max_passes):
+            ang = triangle_min_angles_deg(self.V, np.asarray(self.F))
+            bad = np.flatnonzero(self.alive & (ang < self.bound))
+            changed = False
+            for fi in bad:
+                if self.alive[fi] and self._angle(self.F[fi]) < self.bound:
+                    changed |= self._collapse_short_edge(fi) or self._flip_long_edge(fi)
+            if not changed:
+                return
+
+    def _collapse_short_edge(self, fi) -> bool:
+        t = self.F[fi]
+        lengths = [np.linalg.norm(self.V[t[(k + 1) % 3]] - self.V[t[k]]) for k in range(3)]
+        k = int(np.argmin(lengths))
+        if lengths[k] > self.tol:
+            return False
+        u, w = t[k], t[(k + 1) % 3]
+        return self._collapse(max(u, w), min(u, w)) or self._collapse(min(u, w), max(u, w))
+
+    def _ring(self, x) -> set[int]:
+        return {y for fi in self.vf[x] for y in self.F[fi]} - {x}
+
+    def _collapse(self, r: int, k: int) -> bool:
+        """Remove vertex ``r`` by moving its faces onto ``k`` (edge r-k collapses; k keeps its position)."""
+        f1, f2 = self.he.get((r, k)), self.he.get((k, r))
+        if f1 is None or f2 is None:
+            return False
+        x = next(y for y in self.F[f1] if y not in (r, k))
+        z = next(y for y in self.F[f2] if y not in (r, k))
+        if x == z or self._ring(r) & self._ring(k) != {x, z}:
+            return False  # link condition: the collapse would pinch the surface
+        moved = [g for g in self.vf[r] if g not in (f1, f2)]
+        for g in moved:
+            t = self.F[g]
+            new = [k if y == r else y for y in t]
+            if float(self._normal(new) @ self._normal(t)) <= 0:
+                return False  # a face would fold over
+        for g in (f1, f2):
+            self._unlink(g)
+            self.alive[g] = False
+        for g in moved:
+            self._unlink(g)
+            self.F[g] = [k if y == r else y for y in self.F[g]]
+            self._link(g)
+        self.collapsed += 1
+        return True
+
+    def _flip_long_edge(self, fi) -> bool:
+        t = self.F[fi]
+        lengths = [np.linalg.norm(self.V[t[(k + 1) % 3]] - self.V[t[k]]) for k in range(3)]
+        k = int(np.argmax(lengths))
+        p, q, c = t[k], t[(k + 1) % 3], t[(k + 2) % 3]
+        g = self.he.get((q, p))
+        if g is None:
+            return False
+        d = next(y for y in self.F[g] if y not in (p, q))
+        if d == c or (c, d) in self.he or (d, c) in self.he:
+            return False
+        new_f, new_g = [c, p, d], [d, q, c]
+        n_old = self._normal(t) + self._normal(self.F[g])
+        if self._normal(new_f) @ n_old <= 0 or self._normal(new_g) @ n_old <= 0:
+            return False
+        if min(self._angle(new_f), self._angle(new_g)) <= min(self._angle(t), self._angle(self.F[g])):
+            return False
+        # surface change: the tetrahedron (p, q, c, d) spread over the quad's area
+        vol6 = abs(float(np.linalg.det(np.array([self.V[q] - self.V[p], self.V[c] - self.V[p],
+                                                  self.V[d] - self.V[p]]))))
+        area2 = max(np.linalg.norm(n_old), np.linalg.norm(self._normal(new_f) + self._normal(new_g)))
+        if area2 <= 0 or vol6 / area2 > self.tol:
+            return False
+        self._unlink(fi)
+        self._unlink(g)
+        self.F[fi], self.F[g] = new_f, new_g
+        self._link(fi)
+        self._link(g)
+        self.flipped += 1
+        return True
+
+    def result(self):
+        f = np.asarray([t for t, a in zip(self.F, self.alive) if a], dtype=np.int64).reshape(-1, 3)
+        return _compact(self.V, f)
+
+
+def repair_slivers(vertices: np.ndarray, faces: np.ndarray, *, min_angle_deg: float, tolerance_mm: float):
+    """Repair needle and cap triangles (smallest angle below ``min_angle_deg``) of a closed oriented mesh: a
+    needle's short edge (at most ``tolerance_mm`` long) is collapsed; a cap's long edge is flipped when that
+    lifts both triangles' smallest angle and moves the surface at most ``tolerance_mm``. Vertices keep their
+    positions (a collapse removes one). Returns ``(vertices, faces, n_collapsed, n_flipped)``; the input arrays
+    themselves when nothing changes."""
+    r = _SliverRepair(vertices, faces, min_angle_deg, tolerance_mm)
+    r.repair()
+    if r.collapsed == 0 and r.flipped == 0:
+        return vertices, faces, 0, 0
+    v, f = r.result()
+    return v, f, r.collapsed, r.flipped
+
+
+def overlap_depth_mm(region: trimesh.Trimesh, surface: trimesh.Trimesh) -> float:
+    """How deep an overlap region (e.g. structure ∩ implant) reaches below ``surface``: the largest unsigned
+    distance (libigl, exact point-triangle) from ``surface`` of any vertex of ``region``. The overlap is a
+    polyhedron whose vertices include its deepest corners; for the thin shells this is used on it is the depth
+    of the shell (for a region with a deep interior it is a lower bound, and such regions fail the volume-share
+    check anyway)."""
+    import igl
+
+    if len(region.vertices) == 0:
+        return 0.0
+    d, *_ = igl.signed_distance(np.asarray(region.vertices, dtype=np.float64),
+                                np.asarray(surface.vertices, dtype=np.float64),
+                                np.asarray(surface.faces, dtype=np.int64),
+                                sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)
+    return float(np.max(np.abs(d)))
+
+
+def clip_outside(mesh: trimesh.Trimesh, body: trimesh.Trimesh, *, min_piece_mm3: float):
+    """``mesh`` minus ``body`` (manifold3d), as a list of closed outward pieces; pieces below ``min_piece_mm3``
+    (zero-volume slivers and needles the boolean leaves) are dropped. Returns ``(pieces, n_dropped)``."""
+    rest = to_manifold(mesh) - to_manifold(body)
+    pieces, dropped = [], 0
+    for part in rest.decompose():
+        if part.volume() >= min_piece_mm3:
+            pieces.append(from_manifold(part))
+        else:
+            dropped += 1
+    return pieces, dropped
+
+
+def body_count(mesh: trimesh.Trimesh) -> int:
+    """Number of separate closed bodies (connected components) of a closed mesh."""
+    return len(to_manifold(mesh).decompose())
