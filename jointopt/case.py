@@ -15,6 +15,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .constants import (CLIP_MIN_PIECE_MM3, MAX_OVERLAP_DEPTH_MM, MAX_OVERLAP_PERCENT, MESH_CLEAN_TOLERANCE_MM,
+                        MESH_COLLAPSE_MAX_EDGE_MM,
                         MESH_CLEAN_VOLUME_REL, MESH_SLIVER_ANGLE_DEG, MESH_WELD_TOLERANCE_REL, TOL)
 from .geometry import frozen
 from .records import EntryZone, MeshData, Structure
@@ -540,7 +541,8 @@ def _repair(m: trimesh.Trimesh):
 
     v, f = np.asarray(m.vertices), np.asarray(m.faces)
     v2, f2, coll, flip = repair_slivers(v, f, min_angle_deg=MESH_SLIVER_ANGLE_DEG,
-                                        tolerance_mm=MESH_CLEAN_TOLERANCE_MM)
+                                        tolerance_mm=MESH_COLLAPSE_MAX_EDGE_MM,
+                                        flip_tolerance_mm=MESH_CLEAN_TOLERANCE_MM)
     if not (coll or flip):
         return v, f, (0, 0)
     out = trimesh.Trimesh(v2, f2, process=False)

@@ -45,9 +45,11 @@ LUMEN_BASE_OVERSHOOT_MM = 2.0
 MESH_WELD_TOLERANCE_REL = 1e-8
 #: a triangle whose smallest angle is below this is a sliver (needle or cap) and is repaired on load (deg)
 MESH_SLIVER_ANGLE_DEG = 1.0
-#: cleaning moves the surface at most this far: an edge collapsed is at most this long, an edge flip changes the
-#: surface by at most this much (mm; far below CT and printer resolution)
+#: cleaning moves the surface at most this far by an edge flip (mm; far below CT and printer resolution)
 MESH_CLEAN_TOLERANCE_MM = 1e-3
+#: a needle triangle's short edge is collapsed when at most this long (mm; below a printer's ~0.1 mm and a CT's
+#: ~1 mm; 1e-3 left needles of 0.009 deg in a dented-edge test, which broke candidate generation: no dwell)
+MESH_COLLAPSE_MAX_EDGE_MM = 0.02
 #: a cleaned mesh must keep its volume within this relative tolerance, or the uncleaned mesh is kept
 MESH_CLEAN_VOLUME_REL = 1e-3
 

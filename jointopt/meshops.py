@@ -124,7 +124,7 @@ class _SliverRepair:
     """Edge collapses and edge flips on a closed, oriented triangle mesh (half-edge map), each checked to keep
     the surface a closed oriented 2-manifold and to move it at most ``tolerance_mm``."""
 
-    def __init__(self, vertices, faces, bound_deg: float, tolerance_mm: float):
+    def __init__(self, vertices, faces, bound_deg: float, tolerance_mm: float, flip_tolerance_mm: float):
         self.V = np.array(vertices, dtype=float)
         self.F = [list(map(int, t)) for t in np.asarray(faces)]
         self.alive = np.ones(len(self.F), dtype=bool)
@@ -134,6 +134,7 @@ class _SliverRepair:
             self._link(fi)
         self.bound = bound_deg
         self.tol = tolerance_mm
+        self.flip_tol = flip_tolerance_mm
         self.collapsed = 0
         self.flipped = 0
 
@@ -225,7 +226,7 @@ class _SliverRepair:
         vol6 = abs(float(np.linalg.det(np.array([self.V[q] - self.V[p], self.V[c] - self.V[p],
                                                   self.V[d] - self.V[p]]))))
         area2 = max(np.linalg.norm(n_old), np.linalg.norm(self._normal(new_f) + self._normal(new_g)))
-        if area2 <= 0 or vol6 / area2 > self.tol:
+        if area2 <= 0 or vol6 / area2 > self.flip_tol:
             return False
         self._unlink(fi)
         self._unlink(g)
@@ -240,13 +241,16 @@ class _SliverRepair:
         return _compact(self.V, f)
 
 
-def repair_slivers(vertices: np.ndarray, faces: np.ndarray, *, min_angle_deg: float, tolerance_mm: float):
+def repair_slivers(vertices: np.ndarray, faces: np.ndarray, *, min_angle_deg: float, tolerance_mm: float,
+                   flip_tolerance_mm: float | None = None):
     """Repair needle and cap triangles (smallest angle below ``min_angle_deg``) of a closed oriented mesh: a
     needle's short edge (at most ``tolerance_mm`` long) is collapsed; a cap's long edge is flipped when that
-    lifts both triangles' smallest angle and moves the surface at most ``tolerance_mm``. Vertices keep their
+    lifts both triangles' smallest angle and moves the surface at most ``flip_tolerance_mm`` (default
+    ``tolerance_mm``). Vertices keep their
     positions (a collapse removes one). Returns ``(vertices, faces, n_collapsed, n_flipped)``; the input arrays
     themselves when nothing changes."""
-    r = _SliverRepair(vertices, faces, min_angle_deg, tolerance_mm)
+    r = _SliverRepair(vertices, faces, min_angle_deg, tolerance_mm,
+                      tolerance_mm if flip_tolerance_mm is None else flip_tolerance_mm)
     r.repair()
     if r.collapsed == 0 and r.flipped == 0:
         return vertices, faces, 0, 0
