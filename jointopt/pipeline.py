@@ -111,7 +111,7 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
         plan["verification"] = {"passed": not viol, "violations": viol}
         with timer.stage("implant"):
             printable = build_printable(case.implant.to_trimesh(), [c.axis_mm for c in layout.channels],
-                                        case.channel.diameter_mm)
+                                        case.channel.diameter_mm, entry=case.entry, wall_mm=case.channel.wall_mm)
     else:
         plan["verification"] = {"passed": None, "violations": [],
                                 "note": "applicator channels are not printed; the implant rules do not apply"}

@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from .constants import LUMEN_BASE_OVERSHOOT_MM
-from .geometry import rotation_between
+from .geometry import densify_polyline, frozen, points_to_polyline_distance, rotation_between
 from .meshops import lumen_manifold, to_manifold
 
 #: edges and slivers thinner than this are collapsed before float32 snapping (mm; 1 um)
@@ -29,6 +29,9 @@ PRINT_WELD_TOLERANCE_MM = 1e-3
 MIN_SHELL_VOLUME_MM3 = 1e-3
 #: the written implant's volume may differ from the exact boolean's by this share (float32 rounding is ~1e-7)
 VOLUME_REL_TOL = 1e-4
+#: connector dimples on the entry face: radius (mm; a hemisphere this deep) and the gap between two dimples
+MARK_DIMPLE_RADIUS_MM = 0.6
+MARK_GAP_MM = 0.5
 #: files of the printable implant, in the order they are written
 IMPLANT_STL, IMPLANT_3MF, CHANNELS_STL = "implant.stl", "implant.3mf", "channels.stl"
 
@@ -44,6 +47,7 @@ class Printable:
     lumens_volume_mm3: float
     n_lumens: int
     closed_in_float32: bool  # the cleaning produced a float32 mesh that manifold3d accepts as a 2-manifold
+    marks: "ConnectorMarks | None" = None
 
 
 def print_mesh(m: manifold3d.Manifold) -> tuple[trimesh.Trimesh, bool]:
@@ -72,11 +76,107 @@ def print_mesh(m: manifold3d.Manifold) -> tuple[trimesh.Trimesh, bool]:
     return trimesh.Trimesh(verts, faces, process=False), closed
 
 
-def build_printable(implant: trimesh.Trimesh, axes_mm: list[np.ndarray], diameter_mm: float) -> Printable:
-    """Implant minus the lumen of every channel (axis ``(k, 3)`` mm, entry point first), ready to write."""
+@dataclass(frozen=True, slots=True)
+class ConnectorMarks:
+    """Dimples engraved in the entry face so the physicist connects the transfer tubes in order: one dimple
+    beside the first connector, two beside the second, the others follow in the same rotational direction
+    (counterclockwise looking at the entry face from outside). ``order`` lists channel indices (into the
+    channel list) in connector order; ``dimples_mm`` (k, 3) the dimple centres on the base plane."""
+
+    order: tuple[int, ...]
+    dimples_mm: np.ndarray
+    placed: bool
+    reason: str = ""
+
+
+def connector_order(entry, entry_points_mm: np.ndarray) -> list[int]:
+    """Channel indices counterclockwise around the entry centre, seen from outside (looking along the inward
+    normal), starting with index 0."""
+    pts = np.asarray(entry_points_mm, dtype=float).reshape(-1, 3)
+    if len(pts) == 0:
+        return []
+    n = np.asarray(entry.normal, dtype=float)
+    u = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)  # u x v = n: counterclockwise for a viewer on the outward side
+    rel = pts - np.asarray(entry.center_mm)
+    ang = np.arctan2(rel @ v, rel @ u)
+    ang = np.mod(ang - ang[0], 2 * np.pi)
+    return [0] + [int(i) for i in np.argsort(ang[1:], kind="stable") + 1]
+
+
+def connector_marks(implant: trimesh.Trimesh, entry, axes_mm: list[np.ndarray], diameter_mm: float,
+                    wall_mm: float) -> ConnectorMarks:
+    """Where to engrave the connector dimples (radius ``MARK_DIMPLE_RADIUS_MM``, centred on the base plane):
+    beside the first connector's hole one dimple, beside the second's two; each dimple keeps ``wall_mm`` of
+    material from every lumen and sits wholly inside the flat base face. Directions around the hole are tried
+    from "away from the entry centre" outwards; where none fits the marks are left out and ``reason`` says so."""
+    order = connector_order(entry, np.array([a[0] for a in axes_mm]) if axes_mm else np.zeros((0, 3)))
+    if len(order) < 2:
+        return ConnectorMarks(tuple(order), np.zeros((0, 3)), False, "fewer than two channels: nothing to order")
+    rm = MARK_DIMPLE_RADIUS_MM
+    r_lumen = diameter_mm / 2
+    inward = np.asarray(entry.inward, dtype=float)
+    c = np.asarray(entry.center_mm, dtype=float)
+    dense = [densify_polyline(np.asarray(a, dtype=float), 0.25) for a in axes_mm]
+    V = np.asarray(implant.vertices, dtype=np.float64)
+    F = np.asarray(implant.faces, dtype=np.int64)
+    ring = np.array([[np.cos(t), np.sin(t)] for t in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
+
+    def fits(q: np.ndarray, placed: list[np.ndarray]) -> bool:
+        for d in dense:
+            if points_to_polyline_distance(q[None], d)[0] < r_lumen + rm + wall_mm:
+                return False
+        if any(np.linalg.norm(q - p) < 2 * rm + MARK_GAP_MM - 1e-6 for p in placed):
+            return False
+        # surrounded by material: a ring around the dimple, just inside the base, lies inside the implant
+        e1 = np.cross(inward, [1.0, 0, 0] if abs(inward[0]) < 0.9 else [0, 1.0, 0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(inward, e1)
+        probe = q + (rm + wall_mm) * (ring[:, :1] * e1 + ring[:, 1:] * e2) + 0.3 * inward
+        probe = np.vstack([probe, q + (rm + 0.3) * inward])
+        return bool(np.all(np.asarray(igl.fast_winding_number(V, F, probe)) > 0.5))
+
+    placed: list[np.ndarray] = []
+    for rank, count in ((0, 1), (1, 2)):
+        a = np.asarray(axes_mm[order[rank]], dtype=float)
+        p0 = a[0]
+        away = p0 - c
+        away -= (away @ inward) * inward
+        if np.linalg.norm(away) < 1e-6:
+            away = np.cross(inward, [1.0, 0, 0] if abs(inward[0]) < 0.9 else [0, 1.0, 0])
+        away /= np.linalg.norm(away)
+        side = np.cross(inward, away)
+        found = None
+        for k in range(24):
+            t = (k + 1) // 2 * (np.pi / 12) * (1 if k % 2 else -1)
+            d = np.cos(t) * away + np.sin(t) * side
+            dist = r_lumen + wall_mm + rm + 1e-3  # (1 um above the bound: float round-off)
+            first = p0 + dist * d
+            group = [first + j * (2 * rm + MARK_GAP_MM) * d for j in range(count)]
+            if all(fits(q, placed + group[:j]) for j, q in enumerate(group)):
+                found = group
+                break
+        if found is None:
+            return ConnectorMarks(tuple(order), np.zeros((0, 3)), False,
+                                  f"no room on the entry face for the mark of connector {rank + 1}")
+        placed += found
+    return ConnectorMarks(tuple(order), frozen(np.array(placed)), True)
+
+
+def build_printable(implant: trimesh.Trimesh, axes_mm: list[np.ndarray], diameter_mm: float, *, entry=None,
+                    wall_mm: float | None = None) -> Printable:
+    """Implant minus the lumen of every channel (axis ``(k, 3)`` mm, entry point first), and, given the entry
+    zone and wall, minus the connector dimples (:func:`connector_marks`); ready to write."""
     lumens = [lumen_manifold(a, diameter_mm, base_overshoot_mm=LUMEN_BASE_OVERSHOOT_MM) for a in axes_mm]
     body = to_manifold(implant)
-    carved = manifold3d.Manifold.batch_boolean([body, *lumens], manifold3d.OpType.Subtract) if lumens else body
+    marks = None
+    cutters = list(lumens)
+    if entry is not None and wall_mm is not None:
+        marks = connector_marks(implant, entry, axes_mm, diameter_mm, wall_mm)
+        sph = manifold3d.Manifold.sphere(MARK_DIMPLE_RADIUS_MM, 16)
+        cutters += [sph.translate(tuple(q)) for q in marks.dimples_mm]
+    carved = manifold3d.Manifold.batch_boolean([body, *cutters], manifold3d.OpType.Subtract) if cutters else body
     mesh, closed = print_mesh(carved)
     union = manifold3d.Manifold.batch_boolean(lumens, manifold3d.OpType.Add) if lumens else None
     lumens_mesh = None
@@ -84,7 +184,7 @@ def build_printable(implant: trimesh.Trimesh, axes_mm: list[np.ndarray], diamete
         lumens_mesh, lumens_closed = print_mesh(union)
         closed = closed and lumens_closed
     return Printable(mesh, lumens_mesh, float(body.volume()), float(carved.volume()),
-                     float(union.volume()) if union is not None else 0.0, len(lumens), bool(closed))
+                     float(union.volume()) if union is not None else 0.0, len(lumens), bool(closed), marks)
 
 
 def write_printable(p: Printable, directory: Path) -> list[str]:
@@ -187,6 +287,13 @@ def check_written(p: Printable, directory: Path, names: list[str], axes_mm: list
             files[name] = check_mesh_file(directory / name, expected_bodies=1, expected_volume_mm3=p.volume_mm3,
                                           open_axes_mm=axes_mm)
     stl = files[IMPLANT_STL]
+    marks = None
+    if p.marks is not None:
+        marks = {"placed": p.marks.placed, "reason": p.marks.reason,
+                 "connector_order_channel_ids": [int(channel_ids[i]) for i in p.marks.order],
+                 "dimples_mm": np.round(p.marks.dimples_mm, 3).tolist(),
+                 "how_to_read": "looking at the entry face from outside: one dimple beside the first connector, two "
+                                "beside the second, the others follow counterclockwise"}
     return {
         "checked": "each file reloaded from disk (trimesh.load, default processing) and tested",
         "passed": all(f["passed"] for f in files.values()),
@@ -197,6 +304,7 @@ def check_written(p: Printable, directory: Path, names: list[str], axes_mm: list
         "implant_volume_mm3": p.implant_volume_mm3,
         "lumens_volume_mm3": p.lumens_volume_mm3,
         "files": files,
+        "connector_marks": marks,
     }
 
 

@@ -161,3 +161,40 @@ def test_a_plan_without_dwell_positions_fails_with_exit_3(tmp_path):
     assert "no dwell position" in r.stderr and "Traceback" not in r.stderr
     plan = json.loads((tmp_path / "o" / "plan.json").read_text())
     assert plan["status"] == "failed" and plan["failures"]
+
+
+def test_connector_order_is_counterclockwise_seen_from_outside():
+    from types import SimpleNamespace
+
+    from jointopt.printable import connector_order
+
+    entry = SimpleNamespace(center_mm=np.zeros(3), normal=np.array([0.0, 0.0, -1.0]))
+    # seen from outside (from -z), x appears mirrored: counterclockwise there is clockwise in the x-y plane
+    pts = np.array([[5.0, 0, 0], [0, 5.0, 0], [-5.0, 0, 0], [0, -5.0, 0]])
+    assert connector_order(entry, pts) == [0, 3, 2, 1]
+    entry_up = SimpleNamespace(center_mm=np.zeros(3), normal=np.array([0.0, 0.0, 1.0]))
+    assert connector_order(entry_up, pts) == [0, 1, 2, 3]
+
+
+def test_connector_dimples_are_engraved_and_keep_the_lumens_open(tmp_path):
+    from types import SimpleNamespace
+
+    entry = SimpleNamespace(center_mm=np.zeros(3), normal=np.array([0.0, 0.0, -1.0]),
+                            inward=np.array([0.0, 0.0, 1.0]))
+    implant = box_mesh([30, 30, 40], [0, 0, 20])
+    axes = [np.array([[x, y, z] for z in np.arange(0, 30.1, 0.5)]) for x, y in ((4.0, 0.0), (-2.0, 3.5), (-2.0, -3.5))]
+    plain = build_printable(implant, axes, 2.5)
+    p = build_printable(implant, axes, 2.5, entry=entry, wall_mm=1.0)
+    assert p.marks.placed and len(p.marks.dimples_mm) == 3
+    assert np.allclose(p.marks.dimples_mm[:, 2], 0.0)
+    assert p.volume_mm3 < plain.volume_mm3 - 3 * 0.4  # three hemispheres of 0.6 mm radius (0.45 mm^3 each)
+    names = write_printable(p, tmp_path)
+    rec = check_written(p, tmp_path, names, axes, [10, 11, 12])
+    assert rec["passed"] and all(rec["lumens_open"]) and rec["files"][IMPLANT_STL]["bodies"] == 1
+    marks = rec["connector_marks"]
+    assert marks["connector_order_channel_ids"][0] == 10 and sorted(marks["connector_order_channel_ids"]) == [10, 11, 12]
+    # every dimple keeps the wall from every lumen
+    from jointopt.geometry import points_to_polyline_distance
+
+    for a in axes:
+        assert points_to_polyline_distance(p.marks.dimples_mm, a).min() >= 1.25 + 1.0 + 0.6
