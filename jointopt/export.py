@@ -76,6 +76,13 @@ def summary_markdown(plan: dict) -> str:
                          f"{rec.get('volume_mm3', 0):.1f} mm^3{extra})")
         if p.get("orientation"):
             lines.append(f"- {p['orientation']['guidance']}")
+        cm = p.get("connector_marks")
+        if cm and cm["connector_order_channel_ids"]:
+            order = ", ".join(f"{k + 1}: channel {cid}" for k, cid in enumerate(cm["connector_order_channel_ids"]))
+            where = (cm["how_to_read"] if cm["placed"] else f"no marks engraved ({cm['reason']}); "
+                     "counterclockwise looking at the entry face from outside, starting at channel "
+                     f"{cm['connector_order_channel_ids'][0]}")
+            lines.append(f"- connectors ({where}): {order}")
         lines.append("")
     lines += ["| channel | segment | length (mm) | min bend radius (mm) | min clearance (mm) | dwells |",
               "|---:|---:|---:|---:|---:|---:|"]
