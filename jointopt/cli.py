@@ -6,7 +6,6 @@ broken clearance grid, a rule violation or a printable file that failed its chec
 plan.json and summary.md)."""
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 from typing import Optional
@@ -202,39 +201,27 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
 
 
 @app.command()
-def verify(plan_file: Path = typer.Argument(..., help="plan.json"),
+def verify(plan_file: Path = typer.Argument(..., help="plan.json, or an output directory holding one"),
            case_file: Optional[Path] = typer.Option(None, "--case", help="case YAML (default: the one named in the plan)")):
-    """Re-check every geometric rule of a plan with exact mesh distances; exit 1 naming each violation."""
-    from .case import load_case
-    from .evaluate import verify_channels
+    """Re-check a written plan: its keys, its parameters against the case, the dwell times, the printable files
+    as written and every geometric rule (exact mesh distances); exit 1 naming each violation, 2 on bad input."""
+    from .verify_plan import verify_plan_file
 
     try:
-        plan = json.loads(Path(plan_file).read_text())
-    except FileNotFoundError:
-        _fail(f"{plan_file}: plan file not found")
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        _fail(f"{plan_file}: not valid JSON ({exc})")
-    if not isinstance(plan, dict) or plan.get("schema") != "jointopt.plan/1":
-        _fail(f"{plan_file}: schema: expected 'jointopt.plan/1'")
-    path = case_file or Path(plan.get("case", {}).get("file", ""))
-    try:
-        case = load_case(path)
+        report = verify_plan_file(plan_file, case_file)
     except CaseError as exc:
         _fail(str(exc))
-    ch = plan.get("channel", {})
-    for key in ("diameter_mm", "min_bend_radius_mm", "wall_mm", "max_entry_angle_deg"):
-        if key in ch and abs(float(ch[key]) - float(getattr(case.channel, key))) > 1e-9:
-            console.print(f"note: plan channel.{key} = {ch[key]} differs from the case ({getattr(case.channel, key)});"
-                          " checking against the case", markup=False)
-    viol, checks = verify_channels(case, plan.get("channels", []))
-    for v in viol:
-        console.print(f"VIOLATION {v}", markup=False)
-    n = len(plan.get("channels", []))
-    if viol:
-        console.print(f"{len(viol)} violation(s) in {n} channel(s)")
+    for v in report.violations:
+        console.print(f"VIOLATION {v}", markup=False, highlight=False, soft_wrap=True)
+    if report.violations:
+        console.print(f"{len(report.violations)} violation(s) in {report.n_channels} channel(s) of {report.plan_path}",
+                      markup=False, highlight=False, soft_wrap=True)
         raise typer.Exit(1)
-    mc = min((c.min_clearance_mm for c in checks), default=float("nan"))
-    console.print(f"ok: {n} channel(s) pass every rule (min clearance {mc:.3f} mm)")
+    mc = "n/a" if report.min_clearance_mm is None else f"{report.min_clearance_mm:.3f} mm"
+    console.print(f"ok: {report.n_channels} channel(s) pass every rule (min clearance {mc})", markup=False,
+                  highlight=False, soft_wrap=True)
+    for line in report.checked:
+        console.print(f"  checked: {line}", markup=False, highlight=False, soft_wrap=True)
 
 
 def main() -> None:  # console script entry point

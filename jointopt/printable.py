@@ -263,7 +263,7 @@ def check_mesh_file(path: Path, *, expected_bodies: int, expected_volume_mm3: fl
         rel = abs(rec["volume_mm3"] - expected_volume_mm3) / max(abs(expected_volume_mm3), 1e-9)
         if rel > VOLUME_REL_TOL:
             problems.append(f"volume {rec['volume_mm3']:.1f} mm^3, expected {expected_volume_mm3:.1f} mm^3 "
-                            f"(implant minus lumens)")
+                            f"(the exact boolean's)")
     if open_axes_mm is not None:
         rec["lumens_open"] = lumens_open(mesh, open_axes_mm)
         blocked = [i for i, ok in enumerate(rec["lumens_open"]) if not ok]
@@ -310,7 +310,8 @@ def check_written(p: Printable, directory: Path, names: list[str], axes_mm: list
 
 #: what summary.md, plan.json and the README tell the person who prints the implant
 PRINT_GUIDANCE = ("print base-down (the flat entry face on the bed, the lumens opening onto it) and with NO "
-                  "supports: automatic supports fill the lumens (a slicer test found 12 of 12 FDM lumens filled); "
+                  "supports: automatic supports fill the lumens (PrusaSlicer 2.5 filled 9 of 9 lumens of gyn1's rrt "
+                  "implant with support material); "
                   "without supports every lumen stays open; check each lumen with a guide wire or the transfer "
                   "tube before use")
 

@@ -1,0 +1,290 @@
+"""``jointopt verify``: re-check a written plan (plan.json and the files next to it) against its case.
+
+What is checked, in order (docs/plan-format.md, "Verification"):
+
+1. the keys of plan.json that verify reads, validated with pydantic (a missing or malformed key is bad input:
+   :class:`~jointopt.status.CaseError`, one line naming the file and the key; other keys are not read);
+2. the plan's channel, dwell and entry-zone parameters against the case's (a difference is a violation: the
+   plan was made for another case, or edited);
+3. the dwell times, when present: finite, ``0 <= t <= dose.max_dwell_time_s`` of the case, one per dwell position;
+4. for printed methods, the printable files named in ``artifacts`` reloaded from the plan's directory and checked
+   against the implant minus the lumens recomputed from the case implant and the plan's axes (closed, one body,
+   the exact volume, every lumen open);
+5. the geometric rules of :func:`jointopt.evaluate.verify_channels` (exact distances).
+
+Bad input raises :class:`CaseError`; every violated rule is one line in :attr:`VerifyReport.violations`.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .case import _first_error, load_case
+from .export import PLAN_SCHEMA
+from .status import CaseError
+
+#: name of the plan file inside an output directory
+PLAN_FILE = "plan.json"
+#: the plan's case parameters must equal the case's within this (relative to max(1, |case value|)); JSON keeps
+#: floats exactly, so any real difference is far above it
+PARAM_REL_TOL = 1e-9
+
+# numbers as JSON numbers only (no "1.5" strings, no booleans); Finite rejects NaN / Infinity
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+Number = Annotated[float, Field(strict=True, allow_inf_nan=True)]  # dwell times: non-finite is a violation
+Point = Annotated[list[Finite], Field(min_length=3, max_length=3)]
+
+
+class _Read(BaseModel):
+    """A block of plan.json as verify reads it: extra keys are allowed (plan.json has many)."""
+
+    model_config = ConfigDict(extra="allow", frozen=True)
+
+
+class _Entry(_Read):
+    center_mm: Point
+    normal: Point
+    radius_mm: Finite
+
+
+class _CaseRef(_Read):
+    file: Annotated[str, Field(strict=True, min_length=1)]
+    entry: _Entry
+
+
+class _Channel(_Read):
+    diameter_mm: Finite
+    min_bend_radius_mm: Finite
+    wall_mm: Finite
+    max_entry_angle_deg: Finite
+
+
+class _Dwell(_Read):
+    step_mm: Finite
+    source: Annotated[str, Field(strict=True)]
+    air_kerma_strength_U: Finite
+
+
+class _PlanChannel(_Read):
+    id: Annotated[int, Field(strict=True)]
+    axis_mm: Annotated[list[Point], Field(min_length=2)]
+    dwell_positions_mm: list[Point]
+    dwell_times_s: Optional[list[Number]]
+
+
+class _Artifacts(_Read):
+    implant_mesh: Optional[Annotated[str, Field(strict=True, min_length=1)]]
+    implant_3mf: Optional[Annotated[str, Field(strict=True, min_length=1)]] = None
+    channels_mesh: Optional[Annotated[str, Field(strict=True, min_length=1)]] = None
+
+
+class PlanSpec(_Read):
+    """The parts of plan.json (schema ``jointopt.plan/1``) that ``jointopt verify`` reads."""
+
+    schema_: Literal["jointopt.plan/1"] = Field(alias="schema")
+    case: _CaseRef
+    method: Literal["ring", "linear", "rrt", "optimized"]  # = pipeline.METHODS (a test keeps them equal)
+    channel: _Channel
+    dwell: _Dwell
+    channels: list[_PlanChannel]
+    artifacts: _Artifacts
+    printable: Optional[dict] = None
+
+
+@dataclass(frozen=True, slots=True)
+class VerifyReport:
+    """What ``jointopt verify`` found: one line per violated rule, and one line per check made."""
+
+    plan_path: Path  # the plan.json read (inside the directory when a directory was given)
+    case_path: Path
+    violations: tuple[str, ...]
+    checked: tuple[str, ...]
+    n_channels: int
+    min_clearance_mm: float | None  # least exact clearance over the channels; None when no rule check ran
+
+    @property
+    def passed(self) -> bool:
+        return not self.violations
+
+
+def verify_plan_file(plan_path: str | Path, case_path: str | Path | None = None) -> VerifyReport:
+    """Re-check the plan at ``plan_path`` (a plan.json, or a directory holding one) against its case (the one
+    named in the plan, or ``case_path``). Raises :class:`CaseError` (one line) when the plan or the case cannot
+    be read; returns the violations otherwise."""
+    path, note = _resolve(Path(plan_path))
+    spec, raw = read_plan(path)
+    checked = [f"plan: {path}{note}: schema {PLAN_SCHEMA}, the keys verify reads well-formed; method {spec.method}, "
+               f"{len(spec.channels)} channel(s)"]
+    cpath = Path(case_path) if case_path is not None else _case_file(spec, path)
+    case = load_case(cpath)
+    checked.append(f"case: {cpath}")
+    viol: list[str] = []
+
+    viol += _parameters(spec, case)
+    checked.append("plan parameters equal the case's: channel.diameter_mm, min_bend_radius_mm, wall_mm, "
+                   "max_entry_angle_deg; dwell.step_mm, source, air_kerma_strength_U; case.entry center/normal/radius")
+
+    ids = [c.id for c in spec.channels]
+    dup = sorted({i for i in ids if ids.count(i) > 1})
+    if dup:
+        viol.append(f"channel ids {dup} appear more than once")
+
+    dv, dline = _dwell_times(spec, case)
+    viol += dv
+    checked.append(dline)
+
+    from .pipeline import PRINTED
+
+    printed = spec.method in PRINTED or spec.printable is not None
+    if printed:
+        fv, flines = _printable_files(spec, case, path.parent)
+        viol += fv
+        checked += flines
+
+    min_clear = None
+    if printed:
+        from .evaluate import verify_channels
+
+        rule_viol, checks = verify_channels(case, raw["channels"])
+        viol += rule_viol
+        min_clear = min((c.min_clearance_mm for c in checks), default=None)
+        checked.append("geometric rules (exact distances): entry on E and entry angle, bend radius, clearance from "
+                       "the implant surface and voids, base plane, separation between and within channels, dwell "
+                       "positions on the axis")
+    else:
+        checked.append(f"geometric rules not applied: {spec.method} channels are applicator channels, not printed "
+                       "into the implant")
+    return VerifyReport(path, cpath, tuple(viol), tuple(checked), len(spec.channels), min_clear)
+
+
+def read_plan(path: Path) -> tuple[PlanSpec, dict]:
+    """The validated plan and its raw dict; :class:`CaseError` naming the file and the key otherwise."""
+    label = path.name
+    if not path.is_file():
+        raise CaseError(f"{path}: plan file not found")
+    try:
+        raw = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CaseError(f"{label}: not valid JSON ({exc})") from None
+    except OSError as exc:
+        raise CaseError(f"{path}: cannot be read ({exc.strerror or type(exc).__name__})") from None
+    if not isinstance(raw, dict):
+        raise CaseError(f"{label}: expected a JSON object at the top level")
+    try:
+        spec = PlanSpec.model_validate(raw)
+    except ValidationError as exc:
+        raise CaseError(f"{label}: {_first_error(exc)}") from None
+    return spec, raw
+
+
+def _resolve(path: Path) -> tuple[Path, str]:
+    """A plan file, or the plan.json of a directory (with a note saying so)."""
+    if path.is_dir():
+        inner = path / PLAN_FILE
+        if not inner.is_file():
+            raise CaseError(f"{path}: is a directory without {PLAN_FILE}")
+        return inner, f" (the {PLAN_FILE} of the directory given)"
+    return path, ""
+
+
+def _case_file(spec: PlanSpec, plan_path: Path) -> Path:
+    """``case.file`` of the plan; a relative one is relative to the plan's directory."""
+    p = Path(spec.case.file)
+    return p if p.is_absolute() else plan_path.parent / p
+
+
+def _differs(a: float, b: float) -> bool:
+    return abs(float(a) - float(b)) > PARAM_REL_TOL * max(1.0, abs(float(b)))
+
+
+def _fmt(x) -> str:
+    return f"{list(map(float, x))}" if isinstance(x, (list, tuple, np.ndarray)) else f"{x}"
+
+
+def _parameters(spec: PlanSpec, case) -> list[str]:
+    """One violation per plan parameter that differs from the case's."""
+    out = []
+    pairs = [(f"channel.{k}", getattr(spec.channel, k), getattr(case.channel, k))
+             for k in ("diameter_mm", "min_bend_radius_mm", "wall_mm", "max_entry_angle_deg")]
+    pairs += [(f"dwell.{k}", getattr(spec.dwell, k), getattr(case.dwell, k))
+              for k in ("step_mm", "air_kerma_strength_U")]
+    for key, mine, theirs in pairs:
+        if _differs(mine, theirs):
+            out.append(f"plan {key} = {float(mine)!r} differs from the case ({float(theirs)!r})")
+    if spec.dwell.source != case.dwell.source:
+        out.append(f"plan dwell.source = {spec.dwell.source!r} differs from the case ({case.dwell.source!r})")
+    e = spec.case.entry
+    for key, mine, theirs in (("center_mm", e.center_mm, case.entry.center_mm),
+                              ("normal", e.normal, case.entry.normal)):
+        if any(_differs(a, b) for a, b in zip(mine, np.asarray(theirs, dtype=float))):
+            out.append(f"plan case.entry.{key} = {_fmt(mine)} differs from the case ({_fmt(theirs)})")
+    if _differs(e.radius_mm, case.entry.radius_mm):
+        out.append(f"plan case.entry.radius_mm = {float(e.radius_mm)!r} differs from the case "
+                   f"({float(case.entry.radius_mm)!r})")
+    return out
+
+
+def _dwell_times(spec: PlanSpec, case) -> tuple[list[str], str]:
+    """Violations of the dwell times, and the line saying what was checked."""
+    t_max = float(case.spec.dose.max_dwell_time_s)
+    timed = [c for c in spec.channels if c.dwell_times_s is not None]
+    if not timed:
+        return [], "dwell times: none in the plan (no dose optimization), nothing to check"
+    out = []
+    for c in spec.channels:
+        if c.dwell_times_s is None:
+            out.append(f"channel {c.id}: dwell_times_s is null while other channels have dwell times")
+            continue
+        times, n_pos = c.dwell_times_s, len(c.dwell_positions_mm)
+        if len(times) != n_pos:
+            out.append(f"channel {c.id}: {len(times)} dwell time(s) for {n_pos} dwell position(s)")
+        for k, t in enumerate(times):
+            if not math.isfinite(t):
+                out.append(f"channel {c.id}: dwell_times_s.{k} = {t} is not a finite number")
+            elif t < 0:
+                out.append(f"channel {c.id}: dwell_times_s.{k} = {t:g} s is negative")
+            elif t > t_max:
+                out.append(f"channel {c.id}: dwell_times_s.{k} = {t:g} s exceeds dose.max_dwell_time_s = "
+                           f"{t_max:g} s of the case")
+    return out, (f"dwell times: {len(timed)} channel(s) timed; each finite, in [0, {t_max:g}] s "
+                 f"(dose.max_dwell_time_s), one per dwell position")
+
+
+def _printable_files(spec: PlanSpec, case, directory: Path) -> tuple[list[str], list[str]]:
+    """Reload every printable file named in ``artifacts`` and check it against the implant minus the lumens
+    recomputed from the case implant and the plan's axes."""
+    from .printable import build_printable, check_mesh_file
+
+    axes = [np.asarray(c.axis_mm, dtype=float) for c in spec.channels]
+    art = spec.artifacts
+    out: list[str] = []
+    lines: list[str] = []
+    if art.implant_mesh is None:
+        out.append(f"artifacts.implant_mesh is null: a plan of a printed method ({spec.method}) must name its "
+                   "implant file")
+    named = [(key, name) for key, name in (("implant_mesh", art.implant_mesh), ("implant_3mf", art.implant_3mf),
+                                           ("channels_mesh", art.channels_mesh)) if name is not None]
+    if not named:
+        return out, lines
+    p = build_printable(case.implant.to_trimesh(), axes, case.channel.diameter_mm)
+    for key, name in named:
+        f = directory / name
+        if not f.is_file():
+            out.append(f"{name}: file named in artifacts.{key} not found in {directory.resolve()}")
+            continue
+        if key == "channels_mesh":
+            rec = check_mesh_file(f, expected_bodies=p.n_lumens, expected_volume_mm3=p.lumens_volume_mm3)
+            what = f"{p.n_lumens} lumen bodies, volume {p.lumens_volume_mm3:.1f} mm^3 (the union of the lumens)"
+        else:
+            rec = check_mesh_file(f, expected_bodies=1, expected_volume_mm3=p.volume_mm3, open_axes_mm=axes)
+            what = (f"1 body, volume {p.volume_mm3:.1f} mm^3 (case implant minus {p.n_lumens} lumen(s)), "
+                    f"every lumen open")
+        out += [f"{name}: {problem}" for problem in rec["problems"]]
+        lines.append(f"{name} (artifacts.{key}) reloaded from disk: closed, consistently wound, {what}")
+    return out, lines
