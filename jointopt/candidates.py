@@ -24,7 +24,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .constants import TIP_TO_FIRST_DWELL_MM
-from .geometry import frozen, normalize, segment_segment_distance
+from .geometry import dwell_positions_on_segment, frozen, normalize, segment_segment_distance
 from .records import DwellSegment
 
 
@@ -40,20 +40,6 @@ class CandidateSet:
     @property
     def coverage_fraction(self) -> float:
         return float(self.voxel_covered.mean()) if len(self.voxel_covered) else 0.0
-
-
-def dwell_positions_on_segment(start_mm, tip_mm, step_mm: float) -> np.ndarray:
-    """Dwell positions (k, 3) on ``[start, tip]``, tip side first, every ``step_mm`` from the first one
-    ``TIP_TO_FIRST_DWELL_MM`` before the tip."""
-    start_mm = np.asarray(start_mm, dtype=float)
-    tip_mm = np.asarray(tip_mm, dtype=float)
-    L = float(np.linalg.norm(tip_mm - start_mm))
-    if L < TIP_TO_FIRST_DWELL_MM - 1e-9:
-        return frozen(np.zeros((0, 3)))
-    d = (tip_mm - start_mm) / L
-    k = int(np.floor((L - TIP_TO_FIRST_DWELL_MM) / step_mm + 1e-9)) + 1
-    s = TIP_TO_FIRST_DWELL_MM + step_mm * np.arange(k)
-    return frozen(tip_mm[None, :] - s[:, None] * d[None, :])
 
 
 def _direction_fan() -> np.ndarray:
@@ -86,7 +72,7 @@ def generate_candidates(case, env, *, rng: np.random.Generator) -> CandidateSet:
     ch = case.channel
     opts = case.planner
     w = ch.diameter_mm
-    from .planning import ChannelObstacles
+    from .channels import ChannelObstacles
 
     checker = env.checker(ChannelObstacles(), opts.check_spacing_mm)
     required = ch.clearance_mm + env.margin_mm + opts.segment_inset_mm
@@ -228,9 +214,9 @@ def _pack_pencils(reps, case, checker, tol_cover):
 def has_exit(p_mm, t, checker, min_bend_radius_mm: float, *, length_mm: float = 4.0) -> bool:
     """Cheap reachability pre-check: can an arc of radius >= r_min leave state (p, t) for ``length_mm``?
     Tries the straight continuation and the sharpest turns in 8 directions."""
-    from .geometry import _any_perpendicular, sample_arc
+    from .geometry import any_perpendicular, sample_arc
 
-    e1 = _any_perpendicular(np.asarray(t)[None])[0]
+    e1 = any_perpendicular(np.asarray(t)[None])[0]
     e2 = np.cross(t, e1)
     for k, ang in enumerate([None, *np.linspace(0, 2 * np.pi, 8, endpoint=False)]):
         n = e1 if ang is None else np.cos(ang) * e1 + np.sin(ang) * e2
@@ -358,7 +344,7 @@ def generate_superset(case, env, base: CandidateSet, *, max_candidates: int, lay
     come first, then by covered-voxel count. Ids are 0..k-1 in that order; every segment has a channel exit
     (:func:`has_exit`) at its proximal end.
     """
-    from .planning import ChannelObstacles
+    from .channels import ChannelObstacles
 
     ch = case.channel
     opts = case.planner

@@ -423,7 +423,7 @@ def _contours(targets, oars, implant: trimesh.Trimesh, opts: ContoursSpec, label
 def _clip_to_outside(s: Structure, implant: trimesh.Trimesh, opts: ContoursSpec, field: str, label: str):
     """``s`` clipped to the implant's outside when it overlaps the implant by a thin shell; CaseError when the
     overlap is deeper than ``opts.max_overlap_depth_mm`` or larger than ``opts.max_overlap_percent``."""
-    from .meshops import body_count, clip_outside, from_manifold, overlap_depth_mm
+    from .geometry.meshes import body_count, clip_outside, from_manifold, overlap_depth_mm
 
     sm = s.mesh.to_trimesh()
     inter = _intersection(implant, sm, field, label)
@@ -509,7 +509,7 @@ def _clean(m: trimesh.Trimesh, rel: str, field: str, label: str):
     """Weld coincident vertices (within MESH_WELD_TOLERANCE_REL of the mesh's size) and drop the faces that lose
     a corner, check the mesh is closed and outward, then repair slivers (needles collapsed, caps flipped; see
     :func:`jointopt.meshops.repair_slivers`). A mesh without welds or slivers is returned as read (same arrays)."""
-    from .meshops import min_triangle_angle_deg, weld_vertices
+    from .geometry.meshes import min_triangle_angle_deg, weld_vertices
 
     v0, f0 = np.asarray(m.vertices), np.asarray(m.faces)
     before = min_triangle_angle_deg(v0, f0)
@@ -537,7 +537,7 @@ def _repair(m: trimesh.Trimesh):
     """Sliver repair of a closed outward mesh, kept only if the result is still closed, consistently wound, an
     oriented 2-manifold and of the same volume (within MESH_CLEAN_VOLUME_REL). Returns ``(vertices, faces,
     (collapsed, flipped))``, or the input arrays and the reason the repair was discarded."""
-    from .meshops import repair_slivers, to_manifold
+    from .geometry.meshes import repair_slivers, to_manifold
 
     v, f = np.asarray(m.vertices), np.asarray(m.faces)
     v2, f2, coll, flip = repair_slivers(v, f, min_angle_deg=MESH_SLIVER_ANGLE_DEG,
@@ -581,7 +581,7 @@ def _intersection(a: trimesh.Trimesh, b: trimesh.Trimesh, field: str, label: str
     hi = np.minimum(a.bounds[1], b.bounds[1])
     if np.any(lo >= hi):
         return None
-    from .meshops import to_manifold
+    from .geometry.meshes import to_manifold
 
     try:
         return to_manifold(a) ^ to_manifold(b)

@@ -68,7 +68,7 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
     """Plan channels for a case and write plan.json, implant.stl, implant.3mf, channels.stl and summary.md.
 
     Exit code 3 when the plan is written but failed (reasons in plan.json and summary.md)."""
-    from .outdir import OutputTarget, check_target
+    from .report.outdir import OutputTarget, check_target
     from .pipeline import METHODS, solve as run
 
     if method not in METHODS:
@@ -154,7 +154,7 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
     """Run several methods on one case; write the seed's Table I, coverage curves and layout pictures.
 
     Exit code 3 when a printed method's plan failed (reasons in its plan.json)."""
-    from .compare import run_compare
+    from .report.compare import run_compare
     from .pipeline import METHODS
 
     names = [m.strip() for m in methods.split(",") if m.strip()]
@@ -174,7 +174,7 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
     for r in res["table_rows"]:
         t.add_row(*r)
     console.print(t)
-    from .compare import dose_table, layout_table
+    from .report.compare import dose_table, layout_table
 
     lh, lb = layout_table(res["plans"])
     t3 = Table(title="layouts")

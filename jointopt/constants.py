@@ -59,3 +59,6 @@ MAX_OVERLAP_DEPTH_MM = 1.5
 MAX_OVERLAP_PERCENT = 5.0
 #: pieces a clip leaves that are smaller than this are dropped (mm^3; zero-volume slivers of the boolean)
 CLIP_MIN_PIECE_MM3 = 1e-2
+
+#: the clearance grid stores exact distances within clearance + this band (mm); beyond it only the sign
+CLEARANCE_BAND_EXTRA_MM = 4.0

@@ -15,7 +15,7 @@ from scipy.spatial import cKDTree
 
 from .constants import TOL
 from .geometry import bend_radius_ok, densify_polyline, points_to_polyline_distance, polyline_polyline_distance, turning_radii
-from .planning.validity import build_wall_model
+from .channels.validity import build_wall_model
 
 COVERAGE_NS = (1, 5, 12, 20)
 

@@ -34,9 +34,9 @@ from .dose import dose_rate_matrix
 from . import dvlp
 from .dosimetry import dose_points, structures, v150_fraction
 from .geometry import segment_segment_distance
-from .planning import ChannelObstacles
-from .planning.layout import plan_layout
-from .planning.rrt import ArcRRT, ArcSpace, RRTOptions
+from .channels import ChannelObstacles
+from .channels.layout import plan_layout
+from .channels.rrt import ArcRRT, ArcSpace, RRTOptions
 from .records import Layout
 
 

@@ -17,13 +17,14 @@ from .candidates import generate_candidates
 from .dosimetry import plan_dose
 from .case import Case, case_summary
 from .evaluate import COVERAGE_NS, coverage_radii, grid_points_in_mesh, verify_channels
-from .export import PLAN_SCHEMA, channel_dict, segment_dict, summary_markdown
-from .outdir import OutputTarget, check_target, staged_output
-from .printable import (CHANNELS_STL, IMPLANT_3MF, IMPLANT_STL, build_printable, check_written, print_orientation,
+from .report.plan_json import PLAN_SCHEMA, channel_dict, segment_dict
+from .report.summary import summary_markdown
+from .report.outdir import OutputTarget, check_target, staged_output
+from .report.printable import (CHANNELS_STL, IMPLANT_3MF, IMPLANT_STL, build_printable, check_written, print_orientation,
                         write_printable)
-from .planning import build_environment
-from .planning.layout import plan_layout
-from .baselines import plan_linear, plan_ring
+from .channels import build_environment
+from .channels.layout import plan_layout
+from .channels.baselines import plan_linear, plan_ring
 from .joint import plan_optimized
 
 METHODS = ("ring", "linear", "rrt", "optimized")

@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
+from .geometry import dwell_positions_on_segment, frozen
 from .status import Status
 
 
@@ -72,11 +73,9 @@ class DwellSegment:
 
     def reversed(self, new_id: int | None = None) -> "DwellSegment":
         """The same segment travelled the other way (tip and start swapped, dwell positions recomputed)."""
-        from .candidates import dwell_positions_on_segment  # local: candidates depends on records
-
         d = -self.direction
         pos = dwell_positions_on_segment(self.tip_mm, self.start_mm, self._step())
-        return DwellSegment(self.id if new_id is None else new_id, self.tip_mm, self.start_mm, _ro(d), pos,
+        return DwellSegment(self.id if new_id is None else new_id, self.tip_mm, self.start_mm, frozen(d), pos,
                             self.covered_voxels)
 
     def _step(self) -> float:
@@ -145,9 +144,3 @@ class Layout:
     segments: tuple[DwellSegment, ...]
     plan_results: tuple[PlanResult, ...] = ()
     notes: tuple[str, ...] = ()
-
-
-def _ro(a) -> np.ndarray:
-    arr = np.array(a, dtype=float, copy=True)
-    arr.setflags(write=False)
-    return arr

@@ -86,8 +86,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .constants import TOL
-from .geometry import arc_states, densify_polyline, frozen, polyline_polyline_distance
-from .planning.rrt import make_channel
+from .geometry import arc_states, densify_polyline, frozen, perpendicular, polyline_polyline_distance
+from .channels.rrt import make_channel
 from .records import ArcPiece, Channel, DwellSegment
 from .status import Status
 
@@ -220,11 +220,6 @@ def _casadi():
     return casadi
 
 
-def _perp(d) -> np.ndarray:
-    d = np.asarray(d, dtype=float)
-    h = np.array([1.0, 0, 0]) if abs(d[0]) < 0.9 else np.array([0, 1.0, 0])
-    v = np.cross(d, h)
-    return v / np.linalg.norm(v)
 
 
 def _horner(x, coef):
@@ -929,14 +924,14 @@ class _Program:
             u = U[i] - (U[i] @ t) * t
             k = float(np.linalg.norm(u))
             kappa = min(k, self.kmax)
-            nrm = u / k if k > _STRAIGHT_KAPPA else _perp(t)
+            nrm = u / k if k > _STRAIGHT_KAPPA else perpendicular(t)
             if k <= _STRAIGHT_KAPPA:
                 kappa = 0.0
             pieces.append(ArcPiece(frozen(P[i]), frozen(t), frozen(nrm), float(kappa), float(H[i])))
             pe, _ = arc_states(P[i], t, nrm, kappa, np.array([H[i]]))
             nxt = P[i + 1] if i + 1 < n else np.asarray(seg.start_mm)
             defect = max(defect, float(np.linalg.norm(pe[0] - nxt)))
-        straight = ArcPiece(frozen(seg.start_mm), frozen(seg.direction), frozen(_perp(seg.direction)), 0.0,
+        straight = ArcPiece(frozen(seg.start_mm), frozen(seg.direction), frozen(perpendicular(seg.direction)), 0.0,
                             seg.length_mm)
         # (sampled a hair below the allowed spacing: piece lengths at their bounds are multiples of 0.5 mm,
         # and a junction's 1e-8 mm continuity defect must not push a chord over TOL.axis_spacing_mm)
@@ -948,7 +943,7 @@ class _Program:
 def _verify(case, channels: list[Channel], other_axes) -> list[str]:
     """verify_channels on ``channels`` together, plus their separation from the fixed ``other_axes``."""
     from .evaluate import verify_channels
-    from .export import channel_dict
+    from .report.plan_json import channel_dict
 
     viol, _ = verify_channels(case, [channel_dict(c) for c in channels])
     sep = case.channel.separation_mm - TOL.verify_distance_mm

@@ -26,7 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .case import _first_error, load_case
-from .export import PLAN_SCHEMA
+from .report.plan_json import PLAN_SCHEMA
 from .status import CaseError
 
 #: name of the plan file inside an output directory
@@ -259,7 +259,7 @@ def _dwell_times(spec: PlanSpec, case) -> tuple[list[str], str]:
 def _printable_files(spec: PlanSpec, case, directory: Path) -> tuple[list[str], list[str]]:
     """Reload every printable file named in ``artifacts`` and check it against the implant minus the lumens
     recomputed from the case implant and the plan's axes."""
-    from .printable import build_printable, check_mesh_file
+    from .report.printable import build_printable, check_mesh_file
 
     axes = [np.asarray(c.axis_mm, dtype=float) for c in spec.channels]
     art = spec.artifacts
@@ -272,14 +272,16 @@ def _printable_files(spec: PlanSpec, case, directory: Path) -> tuple[list[str], 
                                            ("channels_mesh", art.channels_mesh)) if name is not None]
     if not named:
         return out, lines
-    p = build_printable(case.implant.to_trimesh(), axes, case.channel.diameter_mm)
+    p = build_printable(case.implant.to_trimesh(), axes, case.channel.diameter_mm, entry=case.entry,
+                        wall_mm=case.channel.wall_mm)  # as solve builds it: lumens and connector dimples
     for key, name in named:
         f = directory / name
         if not f.is_file():
             out.append(f"{name}: file named in artifacts.{key} not found in {directory.resolve()}")
             continue
         if key == "channels_mesh":
-            rec = check_mesh_file(f, expected_bodies=p.n_lumens, expected_volume_mm3=p.lumens_volume_mm3)
+            rec = check_mesh_file(f, expected_bodies=p.n_lumens, expected_volume_mm3=p.lumens_volume_mm3,
+                                  expected_what="union of the lumens")
             what = f"{p.n_lumens} lumen bodies, volume {p.lumens_volume_mm3:.1f} mm^3 (the union of the lumens)"
         else:
             rec = check_mesh_file(f, expected_bodies=1, expected_volume_mm3=p.volume_mm3, open_axes_mm=axes)

@@ -17,7 +17,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # allow running without installing the package
     sys.path.insert(0, str(REPO))
 
-from jointopt import phantoms  # noqa: E402
+from jointopt.testing import phantoms  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from jointopt.case import load_case
-from jointopt.compare import dose_metrics, run_compare
+from jointopt.report.compare import dose_metrics, run_compare
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_TOL = {"segments": 1, "reached": 2, "dwell_positions": 6}

@@ -78,7 +78,7 @@ def open_box(tmp_path_factory):
     """An open 40 x 40 x 60 mm box implant (base z = 0) with a small target beside its +x wall, and its planning
     environment (the planner and refinement conformance cases)."""
     from jointopt.case import load_case
-    from jointopt.planning import build_environment
+    from jointopt.channels import build_environment
 
     tmp = tmp_path_factory.mktemp("open_box")
     target = box_mesh([5, 10, 10], [25, 0, 40])
@@ -90,7 +90,7 @@ def open_box(tmp_path_factory):
 def gyn1_compare(tmp_path_factory):
     """One `jointopt compare` run of gyn1 (ring, linear, rrt, optimized), shared by the end-to-end tests."""
     from jointopt.case import load_case
-    from jointopt.compare import run_compare
+    from jointopt.report.compare import run_compare
 
     out = tmp_path_factory.mktemp("gyn1_compare")
     return run_compare(load_case(GYN1), ["ring", "linear", "rrt", "optimized"], out), out

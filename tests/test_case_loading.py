@@ -12,7 +12,7 @@ import trimesh
 
 from jointopt.case import case_summary, load_case
 from jointopt.constants import MESH_SLIVER_ANGLE_DEG
-from jointopt.meshops import min_triangle_angle_deg, to_manifold
+from jointopt.geometry.meshes import min_triangle_angle_deg, to_manifold
 from jointopt.status import CaseError
 
 from conftest import box_mesh, write_case

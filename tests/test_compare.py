@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from jointopt.case import load_case
-from jointopt.compare import dose_metrics
+from jointopt.report.compare import dose_metrics
 from jointopt.evaluate import coverage_radii, grid_points_in_mesh
 
 from conftest import GYN1, ROOT

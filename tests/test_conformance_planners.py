@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 
 from jointopt.case import load_case
-from jointopt.candidates import dwell_positions_on_segment
+from jointopt.geometry import dwell_positions_on_segment
 from jointopt.evaluate import verify_channels
-from jointopt.export import channel_dict
+from jointopt.report.plan_json import channel_dict
 from jointopt.geometry import frozen
-from jointopt.planning import ChannelObstacles, build_environment
-from jointopt.planning.rrt import ArcRRT, ArcSpace, RRTOptions
+from jointopt.channels import ChannelObstacles, build_environment
+from jointopt.channels.rrt import ArcRRT, ArcSpace, RRTOptions
 from jointopt.records import DwellSegment
 from jointopt.status import Status
 

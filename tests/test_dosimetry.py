@@ -5,13 +5,14 @@ import numpy as np
 import pytest
 import trimesh
 
-from jointopt.candidates import dwell_positions_on_segment
+from jointopt.geometry import dwell_positions_on_segment
 from jointopt.case import load_case
 from jointopt.dose import dose_gy
 from jointopt.dose.dvh import oar_metrics, target_metrics
 from jointopt.dosimetry import dose_points, plan_dose
 from jointopt.geometry import frozen
-from jointopt.planning.rrt import make_channel, _perp
+from jointopt.channels.rrt import make_channel
+from jointopt.geometry import perpendicular as _perp
 from jointopt.records import ArcPiece, DwellSegment
 
 from conftest import box_mesh, write_case

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from jointopt.outdir import MANIFEST, OutputTarget, check_target, staged_output
+from jointopt.report.outdir import MANIFEST, OutputTarget, check_target, staged_output
 from jointopt.status import OutputError
 
 
@@ -137,7 +137,7 @@ def test_cli_solve_keeps_a_foreign_file_and_exits_2(box_case, tmp_path):
 
 def test_compare_refuses_before_planning(box_case, tmp_path, monkeypatch):
     """compare checks every destination before the first solve (a refusal costs no planning time)."""
-    from jointopt import compare
+    from jointopt.report import compare
     from jointopt.case import load_case
 
     def no_solve(*a, **k):

@@ -1,4 +1,4 @@
-"""Tests of jointopt.phantoms: every generated case is a valid, deterministic case
+"""Tests of jointopt.testing.phantoms: every generated case is a valid, deterministic case
 directory; gyn1 matches the anatomy of Garg et al. 2013, Sec. V."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 import trimesh
 import yaml
 
-from jointopt import phantoms
+from jointopt.testing import phantoms
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 

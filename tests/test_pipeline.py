@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from jointopt import phantoms
+from jointopt.testing import phantoms
 from jointopt.case import load_case
 from jointopt.geometry import rotation_between
 from jointopt.pipeline import solve

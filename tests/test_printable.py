@@ -13,8 +13,8 @@ import trimesh
 import yaml
 from scipy.spatial.transform import Rotation
 
-from jointopt import phantoms
-from jointopt.printable import (IMPLANT_3MF, IMPLANT_STL, build_printable, check_mesh_file, check_written,
+from jointopt.testing import phantoms
+from jointopt.report.printable import (IMPLANT_3MF, IMPLANT_STL, build_printable, check_mesh_file, check_written,
                                 print_mesh, write_printable)
 
 from conftest import box_mesh, write_case
@@ -166,7 +166,7 @@ def test_a_plan_without_dwell_positions_fails_with_exit_3(tmp_path):
 def test_connector_order_is_counterclockwise_seen_from_outside():
     from types import SimpleNamespace
 
-    from jointopt.printable import connector_order
+    from jointopt.report.printable import connector_order
 
     entry = SimpleNamespace(center_mm=np.zeros(3), normal=np.array([0.0, 0.0, -1.0]))
     # seen from outside (from -z), x appears mirrored: counterclockwise there is clockwise in the x-y plane

@@ -11,14 +11,14 @@ import pytest
 pytest.importorskip("casadi")
 
 from jointopt.case import load_case  # noqa: E402
-from jointopt.candidates import dwell_positions_on_segment  # noqa: E402
+from jointopt.geometry import dwell_positions_on_segment  # noqa: E402
 from jointopt.evaluate import verify_channels  # noqa: E402
-from jointopt.export import channel_dict  # noqa: E402
+from jointopt.report.plan_json import channel_dict  # noqa: E402
 from jointopt.geometry import arc_end, frozen, polyline_polyline_distance  # noqa: E402
-from jointopt.planning import ChannelObstacles, build_environment  # noqa: E402
-from jointopt.planning.layout import plan_layout  # noqa: E402
-from jointopt.planning.rrt import ArcRRT, ArcSpace, RRTOptions, make_channel  # noqa: E402
-from jointopt.planning.validity import ClearanceField  # noqa: E402
+from jointopt.channels import ChannelObstacles, build_environment  # noqa: E402
+from jointopt.channels.layout import plan_layout  # noqa: E402
+from jointopt.channels.rrt import ArcRRT, ArcSpace, RRTOptions, make_channel  # noqa: E402
+from jointopt.channels.validity import ClearanceField  # noqa: E402
 from jointopt.records import ArcPiece, DwellSegment  # noqa: E402
 from jointopt.refine import RefineOptions, RefineResult, _Grid, refine_channel, refine_channels  # noqa: E402
 from jointopt.status import Status  # noqa: E402

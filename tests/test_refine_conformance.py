@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("casadi")
 
 from jointopt.evaluate import verify_channels  # noqa: E402
-from jointopt.export import channel_dict  # noqa: E402
+from jointopt.report.plan_json import channel_dict  # noqa: E402
 from jointopt.refine import RefineOptions, refine_channel  # noqa: E402
 
 from test_conformance_planners import _arc_rrt, _segment  # noqa: E402

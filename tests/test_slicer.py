@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from jointopt.gcode import (base_down_transform, extrusion_segments, layer_heights_mm, lumen_axis_mm,
+from jointopt.report.gcode import (base_down_transform, extrusion_segments, layer_heights_mm, lumen_axis_mm,
                             lumen_intrusions, segment_axis_distance_mm)
 
 INI = importlib.resources.files("jointopt") / "data" / "print" / "prusaslicer_no_supports.ini"
@@ -189,7 +189,7 @@ def placed(tmp_path_factory):
     """The narrow phantom's printable implant placed base-down on the bed of the shipped settings, and its
     lumen axes in the same (printer) frame."""
     from jointopt.case import load_case
-    from jointopt.phantoms import write_narrow_case
+    from jointopt.testing.phantoms import write_narrow_case
     from jointopt.pipeline import solve
 
     tmp = tmp_path_factory.mktemp("slicer")

@@ -12,9 +12,9 @@ import pytest
 import trimesh
 import yaml
 
-from jointopt import phantoms
+from jointopt.testing import phantoms
 from jointopt.case import load_case
-from jointopt.meshops import from_manifold, to_manifold
+from jointopt.geometry.meshes import from_manifold, to_manifold
 from jointopt.pipeline import solve
 
 

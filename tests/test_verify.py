@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from jointopt.case import load_case
-from jointopt.phantoms import write_narrow_case
+from jointopt.testing.phantoms import write_narrow_case
 from jointopt.pipeline import solve
 
 

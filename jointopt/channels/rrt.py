@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..constants import TOL
-from ..geometry import frozen, normalize, reachability_distance, sample_arc, steer, arc_states
+from ..geometry import arc_states, frozen, normalize, perpendicular, reachability_distance, sample_arc, steer
 from ..records import ArcPiece, Channel, DwellSegment, EntryZone, PlanResult
 from ..status import Status
 from .validity import ValidityChecker
@@ -218,7 +218,7 @@ class ArcRRT:
         return rev
 
     def _build_channel(self, tree, pieces: list[ArcPiece], segment: DwellSegment, channel_id: int) -> Channel:
-        straight = ArcPiece(frozen(segment.start_mm), frozen(segment.direction), frozen(_perp(segment.direction)),
+        straight = ArcPiece(frozen(segment.start_mm), frozen(segment.direction), frozen(perpendicular(segment.direction)),
                             0.0, segment.length_mm)
         return make_channel(channel_id, segment, [*pieces, straight], self.options.output_spacing_mm, origin="rrt")
 
@@ -262,10 +262,3 @@ def _self_clear(axis_mm: np.ndarray, separation_mm: float) -> bool:
     if len(pairs) == 0:
         return True
     return bool(np.all(np.abs(s[pairs[:, 0]] - s[pairs[:, 1]]) <= np.pi / 2 * separation_mm))
-
-
-def _perp(d) -> np.ndarray:
-    d = np.asarray(d, dtype=float)
-    h = np.array([1.0, 0, 0]) if abs(d[0]) < 0.9 else np.array([0, 1.0, 0])
-    v = np.cross(d, h)
-    return v / np.linalg.norm(v)

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from .status import OutputError
+from ..status import OutputError
 
 MANIFEST = ".jointopt-output.json"
 MANIFEST_SCHEMA = "jointopt.output/1"
@@ -126,7 +126,7 @@ def _umask() -> int:
 
 
 def _manifest_doc(target: OutputTarget, staged: Path) -> dict:
-    from . import __version__
+    from .. import __version__
 
     files = {}
     for entry in sorted(os.listdir(staged)):

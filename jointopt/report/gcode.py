@@ -16,7 +16,7 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .constants import LUMEN_BASE_OVERSHOOT_MM
+from ..constants import LUMEN_BASE_OVERSHOOT_MM
 
 __all__ = [
     "extrusion_segments",

@@ -1,10 +1,11 @@
-"""Channel planning: the curvature-constrained space, clearance checks, the arc-RRT and the seed's layout."""
+"""The planning environment of one case: the walls, the clearance field and the margins every planner uses."""
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
 
+from ..constants import CLEARANCE_BAND_EXTRA_MM
 from .validity import ChannelObstacles, ClearanceField, ValidityChecker, WallModel, build_clearance_field, build_wall_model
 
 
@@ -26,10 +27,8 @@ class Environment:
 def build_environment(case, rng: np.random.Generator) -> Environment:
     ch = case.channel
     walls = build_wall_model(case.implant, case.voids, case.entry, ch.clearance_mm)
-    band = ch.clearance_mm + 4.0
+    band = ch.clearance_mm + CLEARANCE_BAND_EXTRA_MM
     field = build_clearance_field(walls, spacing_mm=case.planner.sdf_spacing_mm, band_mm=band, rng=rng)
     margin = field.error_mm + case.planner.extra_margin_mm
     return Environment(walls, field, float(margin), ch.clearance_mm, ch.separation_mm)
 
-
-__all__ = ["Environment", "build_environment", "ChannelObstacles", "ValidityChecker"]

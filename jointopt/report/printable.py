@@ -19,9 +19,9 @@ import manifold3d
 import numpy as np
 import trimesh
 
-from .constants import LUMEN_BASE_OVERSHOOT_MM
-from .geometry import densify_polyline, frozen, points_to_polyline_distance, rotation_between
-from .meshops import lumen_manifold, to_manifold
+from ..constants import LUMEN_BASE_OVERSHOOT_MM
+from ..geometry import densify_polyline, frozen, points_to_polyline_distance, rotation_between
+from ..geometry.meshes import lumen_manifold, to_manifold
 
 #: edges and slivers thinner than this are collapsed before float32 snapping (mm; 1 um)
 PRINT_WELD_TOLERANCE_MM = 1e-3
@@ -229,7 +229,7 @@ def lumens_open(mesh: trimesh.Trimesh, axes_mm: list[np.ndarray]) -> list[bool]:
 
 
 def check_mesh_file(path: Path, *, expected_bodies: int, expected_volume_mm3: float | None = None,
-                    open_axes_mm: list[np.ndarray] | None = None) -> dict:
+                    open_axes_mm: list[np.ndarray] | None = None, expected_what: str = "implant minus lumens") -> dict:
     """Reload a written mesh file and check it: closed (watertight), consistently wound, positive volume, the
     expected number of bodies (shells), the volume of the exact boolean (within ``VOLUME_REL_TOL``), and every
     lumen open (``open_axes_mm``). Returns a JSON-able record with ``passed`` and the reasons it failed."""
@@ -263,7 +263,7 @@ def check_mesh_file(path: Path, *, expected_bodies: int, expected_volume_mm3: fl
         rel = abs(rec["volume_mm3"] - expected_volume_mm3) / max(abs(expected_volume_mm3), 1e-9)
         if rel > VOLUME_REL_TOL:
             problems.append(f"volume {rec['volume_mm3']:.1f} mm^3, expected {expected_volume_mm3:.1f} mm^3 "
-                            f"(the exact boolean's)")
+                            f"({expected_what})")
     if open_axes_mm is not None:
         rec["lumens_open"] = lumens_open(mesh, open_axes_mm)
         blocked = [i for i, ok in enumerate(rec["lumens_open"]) if not ok]
@@ -282,7 +282,7 @@ def check_written(p: Printable, directory: Path, names: list[str], axes_mm: list
     for name in names:
         if name == CHANNELS_STL:
             files[name] = check_mesh_file(directory / name, expected_bodies=p.n_lumens,
-                                          expected_volume_mm3=p.lumens_volume_mm3)
+                                          expected_volume_mm3=p.lumens_volume_mm3, expected_what="union of the lumens")
         else:
             files[name] = check_mesh_file(directory / name, expected_bodies=1, expected_volume_mm3=p.volume_mm3,
                                           open_axes_mm=axes_mm)

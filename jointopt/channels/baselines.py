@@ -22,11 +22,10 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from .constants import TIP_TO_FIRST_DWELL_MM, TOL
-from .geometry import frozen, normalize, segment_segment_distance
-from .planning import ChannelObstacles
-from .planning.rrt import _perp
-from .records import ArcPiece, Channel, Layout
+from ..constants import TIP_TO_FIRST_DWELL_MM, TOL
+from ..geometry import frozen, normalize, perpendicular, segment_segment_distance
+from . import ChannelObstacles
+from ..records import ArcPiece, Channel, Layout
 
 
 def _straight_channel(cid: int, seg_id: int, start, tip, dwell_pos, origin: str) -> Channel:
@@ -37,7 +36,7 @@ def _straight_channel(cid: int, seg_id: int, start, tip, dwell_pos, origin: str)
     n = max(1, int(np.ceil(L / TOL.axis_spacing_mm - 1e-9)))
     axis = start + np.linspace(0, 1, n + 1)[:, None] * (tip - start)
     pos = np.asarray(dwell_pos, dtype=float).reshape(-1, 3)
-    piece = ArcPiece(frozen(start), frozen(u), frozen(_perp(u)), 0.0, L)
+    piece = ArcPiece(frozen(start), frozen(u), frozen(perpendicular(u)), 0.0, L)
     return Channel(cid, seg_id, frozen(axis), frozen(pos), frozen(np.repeat(u[None], len(pos), 0)), (piece,), origin)
 
 
@@ -109,7 +108,7 @@ def plan_linear(case, env, candidates) -> Layout:
 
 
 def _entry_grid(entry, spacing_mm: float) -> np.ndarray:
-    e1 = _perp(entry.normal)
+    e1 = perpendicular(entry.normal)
     e2 = np.cross(entry.normal, e1)
     n = int(np.floor(entry.radius_mm / spacing_mm))
     g = spacing_mm * np.arange(-n, n + 1)
@@ -134,7 +133,7 @@ def plan_ring(case, env) -> Layout:
     tube_r = spec.ring_tube_diameter_mm / 2
     ring_c = cervix - tube_r * axis  # the ring rests against the cervix
     R = spec.ring_diameter_mm / 2 - spec.source_path_inset_mm
-    e1 = _perp(axis)
+    e1 = perpendicular(axis)
     e2 = np.cross(axis, e1)
     channels: list[Channel] = []
     notes = []
