@@ -18,6 +18,8 @@ from .geometry import bend_radius_ok, densify_polyline, points_to_polyline_dista
 from .channels.validity import build_wall_model
 
 COVERAGE_NS = (1, 5, 12, 20)
+#: verification resamples each axis at this spacing for the exact clearance query (mm)
+VERIFY_SPACING_MM = 0.1
 
 
 # --------------------------------------------------------------------------------------------- coverage
@@ -77,10 +79,11 @@ class ChannelCheck:
     length_mm: float
 
 
-def verify_channels(case, channels: list[dict], *, check_spacing_mm: float = 0.1):
+def verify_channels(case, channels, *, check_spacing_mm: float = VERIFY_SPACING_MM):
     """Re-check every geometric rule of the case format with exact mesh distances.
 
-    channels : plan.json channel dicts (``axis_mm``, ``dwell_positions_mm``, ``id``).
+    channels : records with ``id``, ``axis_mm`` (k, 3) and ``dwell_positions_mm`` (d, 3): :class:`Channel`, or
+    :class:`ChannelAxis` read back from a plan.
     Returns ``(violations, checks)``: one line per violated rule, and per-channel measured values.
     """
     ch = case.channel
@@ -91,8 +94,8 @@ def verify_channels(case, channels: list[dict], *, check_spacing_mm: float = 0.1
     checks: list[ChannelCheck] = []
     axes = []
     for c in channels:
-        cid = c["id"]
-        axis = np.asarray(c["axis_mm"], dtype=float)
+        cid = int(c.id)
+        axis = np.asarray(c.axis_mm, dtype=float)
         axes.append((cid, axis))
         if axis.ndim != 2 or axis.shape[1] != 3 or len(axis) < 2 or not np.all(np.isfinite(axis)):
             viol.append(f"channel {cid}: axis_mm must be a list of at least two finite [x, y, z] points")
@@ -139,7 +142,8 @@ def verify_channels(case, channels: list[dict], *, check_spacing_mm: float = 0.1
         if len(pairs) and np.any(np.abs(s[pairs[:, 0]] - s[pairs[:, 1]]) > np.pi / 2 * ch.separation_mm):
             viol.append(f"channel {cid}: the channel comes closer than {ch.separation_mm} mm to itself")
         # dwell positions on the axis
-        dw = np.asarray(c.get("dwell_positions_mm") or np.zeros((0, 3)), dtype=float).reshape(-1, 3)
+        dw = np.asarray(c.dwell_positions_mm if c.dwell_positions_mm is not None else np.zeros((0, 3)),
+                        dtype=float).reshape(-1, 3)
         if len(dw):
             dd = points_to_polyline_distance(dw, axis)
             if dd.max() > TOL.dwell_on_axis_mm:

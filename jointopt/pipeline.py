@@ -104,7 +104,7 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
     printable = None
     if method in PRINTED:
         with timer.stage("verify"):
-            viol, checks = verify_channels(case, plan["channels"])
+            viol, checks = verify_channels(case, layout.channels)
         by_id = {c.channel_id: c for c in checks}
         for c in plan["channels"]:
             if c["id"] in by_id:

@@ -122,6 +122,16 @@ class Channel:
 
 
 @dataclass(frozen=True, slots=True)
+class ChannelAxis:
+    """A channel's geometry as a plan file holds it (what verification needs): ``axis_mm`` (k, 3) from the
+    entry point to the closed tip, ``dwell_positions_mm`` (d, 3)."""
+
+    id: int
+    axis_mm: np.ndarray
+    dwell_positions_mm: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
 class PlanResult:
     """What one planner run returns (OMPL-style): a status, the channel if solved, and the search tree."""
 

@@ -943,9 +943,8 @@ class _Program:
 def _verify(case, channels: list[Channel], other_axes) -> list[str]:
     """verify_channels on ``channels`` together, plus their separation from the fixed ``other_axes``."""
     from .evaluate import verify_channels
-    from .report.plan_json import channel_dict
 
-    viol, _ = verify_channels(case, [channel_dict(c) for c in channels])
+    viol, _ = verify_channels(case, channels)
     sep = case.channel.separation_mm - TOL.verify_distance_mm
     for c in channels:
         for j, ax in enumerate(other_axes):

@@ -151,7 +151,12 @@ def verify_plan_file(plan_path: str | Path, case_path: str | Path | None = None)
     if printed:
         from .evaluate import verify_channels
 
-        rule_viol, checks = verify_channels(case, raw["channels"])
+        from .records import ChannelAxis
+
+        axes = [ChannelAxis(int(c["id"]), np.asarray(c["axis_mm"], dtype=float),
+                            np.asarray(c.get("dwell_positions_mm") or np.zeros((0, 3)), dtype=float).reshape(-1, 3))
+                for c in raw["channels"]]
+        rule_viol, checks = verify_channels(case, axes)
         viol += rule_viol
         min_clear = min((c.min_clearance_mm for c in checks), default=None)
         checked.append("geometric rules (exact distances): entry on E and entry angle, bend radius, clearance from "

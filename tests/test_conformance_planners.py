@@ -10,7 +10,6 @@ import pytest
 from jointopt.case import load_case
 from jointopt.geometry import dwell_positions_on_segment
 from jointopt.evaluate import verify_channels
-from jointopt.report.plan_json import channel_dict
 from jointopt.geometry import frozen
 from jointopt.channels import ChannelObstacles, build_environment
 from jointopt.channels.rrt import ArcRRT, ArcSpace, RRTOptions
@@ -59,7 +58,7 @@ def test_open_box_is_solved_and_verifies(open_box, planner):
     assert np.allclose(ch.axis_mm[-1], seg.tip_mm)
     # length never below the straight-line bound from E to the tip
     assert ch.length_mm >= np.linalg.norm(seg.tip_mm - ch.axis_mm[0]) - 1e-9
-    viol, _ = verify_channels(case, [channel_dict(ch)])
+    viol, _ = verify_channels(case, [ch])
     assert viol == []
 
 
@@ -69,7 +68,7 @@ def test_bent_requirement_is_solved(open_box, planner):
     seg = _segment([-5, 0, 45], [10, 0, 45])  # horizontal: the channel must turn 90 degrees
     res = PLANNERS[planner](case, env, seg, 1)
     assert res.status == Status.EXACT_SOLUTION
-    viol, checks = verify_channels(case, [channel_dict(res.channel)])
+    viol, checks = verify_channels(case, [res.channel])
     assert viol == [] and checks[0].min_bend_radius_mm >= case.channel.min_bend_radius_mm * (1 - 1e-3)
 
 
@@ -107,5 +106,5 @@ def test_every_seed_gives_a_verified_channel(open_box, planner):
         for seg in (_segment([-5, 0, 45], [10, 0, 45]), _segment([12, 0, 35], [12, 0, 50])):
             res = PLANNERS[planner](case, env, seg, seed)
             if res.status == Status.EXACT_SOLUTION:
-                viol, _ = verify_channels(case, [channel_dict(res.channel)])
+                viol, _ = verify_channels(case, [res.channel])
                 assert viol == [], (seed, viol)

@@ -13,7 +13,6 @@ pytest.importorskip("casadi")
 from jointopt.case import load_case  # noqa: E402
 from jointopt.geometry import dwell_positions_on_segment  # noqa: E402
 from jointopt.evaluate import verify_channels  # noqa: E402
-from jointopt.report.plan_json import channel_dict  # noqa: E402
 from jointopt.geometry import arc_end, frozen, polyline_polyline_distance  # noqa: E402
 from jointopt.channels import ChannelObstacles, build_environment  # noqa: E402
 from jointopt.channels.layout import plan_layout  # noqa: E402
@@ -66,7 +65,7 @@ def _s_curve(segment) -> "Channel":  # noqa: F821
 
 
 def _verified(case, channels, fixed_axes=()):
-    viol, checks = verify_channels(case, [channel_dict(c) for c in channels])
+    viol, checks = verify_channels(case, list(channels))
     for c in channels:
         for ax in fixed_axes:
             d = polyline_polyline_distance(np.asarray(c.axis_mm), np.asarray(ax))

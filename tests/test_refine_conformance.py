@@ -8,7 +8,6 @@ import pytest
 pytest.importorskip("casadi")
 
 from jointopt.evaluate import verify_channels  # noqa: E402
-from jointopt.report.plan_json import channel_dict  # noqa: E402
 from jointopt.refine import RefineOptions, refine_channel  # noqa: E402
 
 from test_conformance_planners import _arc_rrt, _segment  # noqa: E402
@@ -24,7 +23,7 @@ def test_straight_corridor_gives_a_straight_channel(open_box):
     res = refine_channel(case, env, rrt, seg, [], options=FAST)
     # an RRT path that is already straight may be kept (refinement must be strictly shorter to replace it)
     ch = res.channel
-    viol, _ = verify_channels(case, [channel_dict(ch)])
+    viol, _ = verify_channels(case, [ch])
     assert viol == []
     straight = np.linalg.norm(ch.axis_mm[-1] - ch.axis_mm[0])
     assert ch.length_mm <= straight + 0.5  # (nearly) the straight line
@@ -36,7 +35,7 @@ def test_required_bend_keeps_the_minimum_radius(open_box):
     seg = _segment([-5, 0, 45], [10, 0, 45])
     rrt = _arc_rrt(case, env, seg, 1).channel
     res = refine_channel(case, env, rrt, seg, [], options=FAST)
-    viol, checks = verify_channels(case, [channel_dict(res.channel)])
+    viol, checks = verify_channels(case, [res.channel])
     assert viol == []
     assert checks[0].min_bend_radius_mm >= case.channel.min_bend_radius_mm * (1 - 1e-3)
 
