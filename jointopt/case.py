@@ -14,6 +14,12 @@ import trimesh
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from .constants import (RRT_CHECK_SPACING_MM, RRT_ENTRY_CONNECT_ATTEMPTS, RRT_ENTRY_SAMPLE_PROBABILITY,
+                        RRT_MAX_ITERATIONS, RRT_STEP_MM, RRT_TIME_LIMIT_S)
+from .constants import (REFINE_BEND_WEIGHT_MM2, REFINE_CLEARANCE_WEIGHT, REFINE_CONSTR_VIOL_TOL,
+                        REFINE_EXTRA_CLEARANCE_MM, REFINE_JOINT_MAX_PAIRS, REFINE_JOINT_SEED, REFINE_MAX_ITER,
+                        REFINE_MAX_PIECE_LENGTH_MM, REFINE_MAX_ROUNDS, REFINE_MIN_PIECE_LENGTH_MM,
+                        REFINE_PIECE_LENGTH_MM, REFINE_TIME_LIMIT_S, REFINE_TOL)
 from .constants import (CLIP_MIN_PIECE_MM3, MAX_OVERLAP_DEPTH_MM, MAX_OVERLAP_PERCENT, MESH_CLEAN_TOLERANCE_MM,
                         MESH_COLLAPSE_MAX_EDGE_MM,
                         MESH_CLEAN_VOLUME_REL, MESH_SLIVER_ANGLE_DEG, MESH_WELD_TOLERANCE_REL, TOL)
@@ -81,12 +87,12 @@ class PlannerSpec(_Block):
 
     seed: Annotated[int, Field(ge=0)] = 0
     # arc-RRT (seed Section IV)
-    step_mm: PosFloat = 6.0  # Delta: longest arc added per extension
-    max_iterations: Annotated[int, Field(gt=0)] = 4000  # per channel (and per orientation tried)
-    time_limit_s: PosFloat = 15.0  # per channel: a safety net; the iteration limit is the (deterministic) budget
-    entry_sample_probability: Annotated[float, Field(ge=0, le=1)] = 0.15  # bias 1: sample E more often
-    entry_connect_attempts: Annotated[int, Field(ge=1)] = 4  # bias 2: tries to connect each new node to E
-    check_spacing_mm: PosFloat = 0.25  # clearance checked along arcs at this spacing
+    step_mm: PosFloat = RRT_STEP_MM  # Delta: longest arc added per extension
+    max_iterations: Annotated[int, Field(gt=0)] = RRT_MAX_ITERATIONS  # per channel (and per orientation tried)
+    time_limit_s: PosFloat = RRT_TIME_LIMIT_S  # per channel: a safety net; the iteration limit is the budget
+    entry_sample_probability: Annotated[float, Field(ge=0, le=1)] = RRT_ENTRY_SAMPLE_PROBABILITY  # bias 1
+    entry_connect_attempts: Annotated[int, Field(ge=1)] = RRT_ENTRY_CONNECT_ATTEMPTS  # bias 2: tries into E
+    check_spacing_mm: PosFloat = RRT_CHECK_SPACING_MM  # clearance checked along arcs at this spacing
     try_reversed: bool = True  # if a segment cannot be reached, try it travelled the other way
     reserve_segments: bool = True  # channels also keep clear of segments not yet planned (addition to the seed)
     # clearance field
@@ -198,6 +204,41 @@ class ContoursSpec(_Block):
     max_overlap_percent: Annotated[float, Field(ge=0, le=100)] = MAX_OVERLAP_PERCENT  # of the structure's volume
 
 
+class RefineSpec(_Block):
+    """CasADi/IPOPT refinement of the channels (``--method optimized`` with ``selection.refine``); the options a
+    user may set (the rest of ``jointopt.channels.refine.RefineOptions`` is internal). Defaults in constants.py."""
+
+    time_limit_s: PosFloat = REFINE_TIME_LIMIT_S  # IPOPT wall time per program (one channel, or the joint program)
+    max_iter: Annotated[int, Field(gt=0)] = REFINE_MAX_ITER  # IPOPT iterations per solve (per trust-region round)
+    max_rounds: Annotated[int, Field(gt=0)] = REFINE_MAX_ROUNDS  # trust-region rounds per program
+    piece_length_mm: PosFloat = REFINE_PIECE_LENGTH_MM  # arc pieces of the initial guess
+    min_piece_length_mm: PosFloat = REFINE_MIN_PIECE_LENGTH_MM  # piece-length bounds while optimising
+    max_piece_length_mm: PosFloat = REFINE_MAX_PIECE_LENGTH_MM
+    tol: PosFloat = REFINE_TOL  # IPOPT tol
+    constr_viol_tol: PosFloat = REFINE_CONSTR_VIOL_TOL  # IPOPT constr_viol_tol
+    extra_clearance_mm: NonNegFloat = REFINE_EXTRA_CLEARANCE_MM  # on top of the rule's clearance and the margin
+    bend_weight_mm2: NonNegFloat = REFINE_BEND_WEIGHT_MM2  # objective: weight of the bending energy
+    clearance_weight: NonNegFloat = REFINE_CLEARANCE_WEIGHT  # objective: reward for clearance above the minimum
+    joint_max_pairs: Annotated[int, Field(ge=0)] = REFINE_JOINT_MAX_PAIRS  # joint program skipped above this
+    joint_seed: str = REFINE_JOINT_SEED  # the joint program starts from "sequential" (its fallback) or "rrt"
+
+    @field_validator("max_piece_length_mm")
+    @classmethod
+    def _piece_order(cls, v: float, info) -> float:
+        lo, mid = info.data.get("min_piece_length_mm"), info.data.get("piece_length_mm")
+        if lo is not None and mid is not None and not lo <= mid <= v:
+            raise ValueError(f"expected min_piece_length_mm <= piece_length_mm <= max_piece_length_mm "
+                             f"(got {lo:g} <= {mid:g} <= {v:g})")
+        return v
+
+    @field_validator("joint_seed")
+    @classmethod
+    def _joint_seed(cls, v: str) -> str:
+        if v not in ("sequential", "rrt"):
+            raise ValueError("expected 'sequential' or 'rrt'")
+        return v
+
+
 class BaselinesSpec(_Block):
     ring: RingSpec = RingSpec()
     linear: LinearSpec = LinearSpec()
@@ -217,6 +258,7 @@ class CaseSpec(_Block):
     dose: DoseSpec = DoseSpec()
     selection: SelectionSpec = SelectionSpec()
     contours: ContoursSpec = ContoursSpec()
+    refine: RefineSpec = RefineSpec()
 
     @field_validator("name")
     @classmethod
@@ -593,28 +635,3 @@ def _intersection_volume(a: trimesh.Trimesh, b: trimesh.Trimesh, field: str = "m
     """Volume of a ∩ b (mm^3), by manifold3d booleans; bounding boxes first."""
     inter = _intersection(a, b, field, label)
     return 0.0 if inter is None else float(inter.volume())
-
-
-def case_summary(case: Case) -> dict:
-    """Small JSON-able description of a case (for plan.json)."""
-    return {
-        "name": case.name,
-        "file": str(case.path),
-        "targets": {t.name: {"prescription_gy": t.prescription_gy, "volume_cm3": t.mesh.volume_mm3 / 1000}
-                    for t in case.targets},
-        "oars": {o.name: {"d2cc_limit_gy": o.d2cc_limit_gy, "volume_cm3": o.mesh.volume_mm3 / 1000}
-                 for o in case.oars},
-        "entry": {"center_mm": case.entry.center_mm.tolist(), "normal": case.entry.normal.tolist(),
-                  "radius_mm": case.entry.radius_mm},
-        "contours": {
-            "overlaps": [{"structure": o.structure, "with": o.with_, "volume_mm3": o.volume_mm3,
-                          "depth_mm": o.depth_mm, "action": o.action, "pieces": o.pieces,
-                          "pieces_dropped": o.pieces_dropped} for o in case.overlaps],
-            "cleaning": {c.field: {"file": c.file, "faces_before": c.faces_before, "faces_after": c.faces_after,
-                                   "min_angle_before_deg": c.min_angle_before_deg,
-                                   "min_angle_after_deg": c.min_angle_after_deg,
-                                   "vertices_welded": c.vertices_welded, "faces_dropped": c.faces_dropped,
-                                   "edges_collapsed": c.edges_collapsed, "edges_flipped": c.edges_flipped,
-                                   "changed": c.changed, "reverted": c.reverted} for c in case.cleaning},
-        },
-    }

@@ -62,3 +62,93 @@ CLIP_MIN_PIECE_MM3 = 1e-2
 
 #: the clearance grid stores exact distances within clearance + this band (mm); beyond it only the sign
 CLEARANCE_BAND_EXTRA_MM = 4.0
+
+# ------------------------------------------------------------------ random streams
+#: every random choice derives from ``numpy.random.default_rng([planner.seed, STREAM, ...])``; the stream ids
+#: keep the stages' draws independent (same case + seed = same plan). Segment-indexed streams carry the stream
+#: id first, so segment ids never collide with the stage streams.
+RNG_ENVIRONMENT = 1  # clearance-field error sampling
+RNG_CANDIDATES = 2  # candidate segments (triangle sampling)
+RNG_SUPERSET = 3  # optimized: candidate superset
+RNG_SELECTION_POINTS = 4  # optimized: the selection's subsample of the dose points
+RNG_LAYOUT = 5  # the seed's layout: [seed, RNG_LAYOUT, segment id]
+RNG_PRECHECK = 7  # optimized: reachability pre-check, [seed, RNG_PRECHECK, segment id]
+RNG_ADDED = 11  # optimized: channels added by column generation, [seed, RNG_ADDED, segment id]
+
+#: channel axes already placed are sampled at this spacing for the obstacle KD-tree (mm)
+OBSTACLE_SPACING_MM = 0.25
+
+# ------------------------------------------------------------------ arc-RRT defaults (case planner block)
+#: the defaults of the case's ``planner`` block and of :class:`jointopt.channels.rrt.RRTOptions` (one place)
+RRT_STEP_MM = 6.0
+RRT_MAX_ITERATIONS = 4000
+RRT_TIME_LIMIT_S = 15.0  # a safety net: the iteration limit is the (deterministic) budget
+RRT_ENTRY_SAMPLE_PROBABILITY = 0.15
+RRT_ENTRY_CONNECT_ATTEMPTS = 4
+RRT_CHECK_SPACING_MM = 0.25
+#: the optimized method's reachability pre-check stops each try after this long (s): a quick verdict only
+PRECHECK_TIME_LIMIT_S = 0.15
+
+# ------------------------------------------------------------------ channel refinement defaults (case refine block)
+#: the defaults of the case's ``refine`` block and of :class:`jointopt.channels.refine.RefineOptions` (one place)
+REFINE_TIME_LIMIT_S = 60.0  # IPOPT wall time per program (one channel in sequential mode, or the joint program)
+REFINE_MAX_ITER = 300  # IPOPT iterations per solve (per trust-region round)
+REFINE_MAX_ROUNDS = 8  # trust-region rounds per program
+REFINE_PIECE_LENGTH_MM = 3.0  # target length of one arc piece in the initial guess
+REFINE_MIN_PIECE_LENGTH_MM = 0.5  # bounds on the piece lengths while optimising
+REFINE_MAX_PIECE_LENGTH_MM = 5.0
+REFINE_TOL = 1e-6  # IPOPT's tol
+REFINE_CONSTR_VIOL_TOL = 1e-7  # IPOPT's constr_viol_tol
+REFINE_EXTRA_CLEARANCE_MM = 0.0  # clearance demanded on top of the rule's clearance + the interpolant's margin
+REFINE_BEND_WEIGHT_MM2 = 10.0  # weight of the bending energy sum |u|^2 h
+REFINE_CLEARANCE_WEIGHT = 0.05  # weight of the (capped) clearance reward per mm of channel
+REFINE_JOINT_MAX_PAIRS = 4000  # the joint program is skipped above this many separation pairs
+REFINE_JOINT_SEED = "sequential"  # the joint program starts from the sequential result ("sequential") or the RRT's
+
+#: the clearance grid's measured interpolation error (a sample maximum) is multiplied by this before it becomes
+#: the planner's margin: a sample maximum underestimates the true maximum
+GRID_ERROR_SAFETY_FACTOR = 1.25
+
+# ------------------------------------------------------------------ dose optimization defaults
+# The user-facing defaults are case.DoseSpec / case.SelectionSpec; these are the numbers they hold, defined once
+# so the optimizer functions (jointopt.dose.optimize) default to the same values.
+
+#: IPSA-style penalty LP (``dose.optimizer: lp``): weight of target underdose, of target dose above
+#: ``PENALTY_MAX_TARGET_FACTOR`` x prescription, of OAR dose above its limit (per Gy, volume-weighted), and of the
+#: dwell-time modulation restriction (per s of |t_i - t_j| between neighbours)
+PENALTY_W_TARGET_UNDER = 5.0
+PENALTY_W_TARGET_OVER = 0.5
+PENALTY_W_OAR_OVER = 5.0
+PENALTY_W_MODULATION = 0.05
+PENALTY_MAX_TARGET_FACTOR = 1.5
+
+#: the LP sequence's *soft start LP* (jointopt.dose.optimize.lp_sequence): weights of underdose, of dose above
+#: V150_FACTOR x prescription and of OAR dose above its limit, each per Gy relative to its threshold and per total
+#: target volume. Not the penalty LP's weights: this LP only decides which points start out hot, and the bundled
+#: cases' plans depend on exactly these numbers.
+LP_SEQUENCE_SOFT_W_UNDER = 1.0
+LP_SEQUENCE_SOFT_W_HOT = 0.5
+LP_SEQUENCE_SOFT_W_OAR = 5.0
+#: rounds of the LP sequence (``dose.lp_rounds``)
+LP_SEQUENCE_ROUNDS = 8
+
+#: the dose-volume model (LP sequence and MILP): dose factor of the V150 cap; relative safety margin on every
+#: threshold (covered needs p (1 + margin), an OAR point below its limit L (1 - margin)); penalty per
+#: ``max_dwell_time_s`` of total dwell time (a tie-break towards shorter plans)
+V150_FACTOR = 1.5
+DOSE_VOLUME_THRESHOLD_MARGIN = 1e-6
+DOSE_VOLUME_EPSILON_TIME = 1e-5
+#: how the dose-volume objective weighs the targets: "mean" (each target's V100 counts equally, so a small target
+#: is not traded for a large one) or "volume" (pooled V100). One value for the LP sequence and the MILP, so the
+#: MILP's start (the LP sequence) optimizes the same objective.
+DOSE_VOLUME_TARGET_WEIGHTING = "mean"
+
+#: time limit of one dose optimization (``dose.time_limit_s``, s) and the relative MIP gap of the dose-volume MILP
+#: in the dose stage (``dose.dose_volume_method: milp``)
+DOSE_TIME_LIMIT_S = 60.0
+DOSE_MIP_REL_GAP = 5e-4
+#: the selection MILP (``selection.strategy: milp``): time limit per solve (s) and relative MIP gap
+SELECTION_TIME_LIMIT_S = 30.0
+SELECTION_MIP_REL_GAP = 1e-3
+#: column generation's reachability pre-check: time limit of the quick obstacle-free arc-RRT per segment (s)
+PRECHECK_TIME_LIMIT_S = 0.15

@@ -4,7 +4,6 @@ load_case -> build_environment -> generate_candidates -> plan_layout (method) ->
 """
 from __future__ import annotations
 
-import json
 import tempfile
 import time
 from contextlib import contextmanager
@@ -13,11 +12,13 @@ from typing import Callable
 
 import numpy as np
 
+from .constants import RNG_CANDIDATES, RNG_ENVIRONMENT
+
 from .candidates import generate_candidates
 from .dosimetry import plan_dose
-from .case import Case, case_summary
+from .case import Case
 from .evaluate import COVERAGE_NS, coverage_radii, grid_points_in_mesh, verify_channels
-from .report.plan_json import PLAN_SCHEMA, channel_dict, segment_dict
+from .report.plan_json import plan_record, write_plan_json
 from .report.summary import summary_markdown
 from .report.outdir import OutputTarget, check_target, staged_output
 from .report.printable import (CHANNELS_STL, IMPLANT_3MF, IMPLANT_STL, build_printable, check_written, print_orientation,
@@ -77,9 +78,9 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
     timer = _Timer((lambda name: progress("stage", 0, 0, name)) if progress else None)
     seed = case.planner.seed
     with timer.stage("environment"):
-        env = build_environment(case, np.random.default_rng([seed, 1]))
+        env = build_environment(case, np.random.default_rng([seed, RNG_ENVIRONMENT]))
     with timer.stage("candidates"):
-        cands = generate_candidates(case, env, rng=np.random.default_rng([seed, 2]))
+        cands = generate_candidates(case, env, rng=np.random.default_rng([seed, RNG_CANDIDATES]))
     if progress and method == "rrt":
         progress("start", 0, len(cands.segments), None)
     with timer.stage("channels"):
@@ -97,7 +98,7 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
     if method == "optimized" and case.spec.selection.refine and layout.channels:
         with timer.stage("refine"):
             layout, refine_record = _refine(case, env, layout)
-    plan = _plan_dict(case, method, layout, cands, env, timer)
+    plan = plan_record(case, method, layout, cands, env)
     if method == "optimized":
         plan["selection"] = sel_record
         plan["refinement"] = refine_record
@@ -146,7 +147,7 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
         plan["timings_s"] = dict(timer.timings)
         if target is not None:
             (stage / "summary.md").write_text(summary_markdown(plan))
-            (stage / "plan.json").write_text(json.dumps(plan, indent=1, allow_nan=False))
+            write_plan_json(plan, stage)
             written = target.path
     return plan, written
 
@@ -177,35 +178,6 @@ def _coverage(case: Case, channels) -> tuple[dict, dict]:
         cov[t.name] = {str(k): v for k, v in radii.items()}
         npts[t.name] = int(len(pts))
     return cov, {"grid_mm": COVERAGE_GRID_MM, "points": npts}
-
-
-def _plan_dict(case: Case, method: str, layout, cands, env, timer) -> dict:
-    ch = case.channel
-    n_dwell = int(sum(len(c.dwell_positions_mm) for c in layout.channels))
-    return {
-        "schema": PLAN_SCHEMA,
-        "case": case_summary(case),
-        "method": method,
-        "seed": case.planner.seed,
-        "channel": {"diameter_mm": ch.diameter_mm, "min_bend_radius_mm": ch.min_bend_radius_mm,
-                    "wall_mm": ch.wall_mm, "max_entry_angle_deg": ch.max_entry_angle_deg},
-        "dwell": {"step_mm": case.dwell.step_mm, "source": case.dwell.source,
-                  "air_kerma_strength_U": case.dwell.air_kerma_strength_U},
-        "stats": {"segments": len(layout.segments), "reached": len(layout.channels), "dwell_positions": n_dwell,
-                  "marked_faces": cands.marked_faces, "marked_voxels": int(len(cands.voxel_points_mm)),
-                  "voxels_covered_fraction": cands.coverage_fraction,
-                  "clearance_grid_error_mm": env.field.error_mm, "planner_margin_mm": env.margin_mm},
-        "channels": [channel_dict(c) for c in layout.channels],
-        "segments": [segment_dict(s) for s in layout.segments],
-        "unreached": [{"segment": int(s), "reason": r} for s, r in layout.unreached],
-        "notes": [*case.notes, *layout.notes],
-        "planner": [{"segment": int(s.id), "status": r.status.value, "iterations": r.iterations,
-                     "time_s": r.time_s, "tree_size": r.tree_size}
-                    for s, r in zip(layout.segments, layout.plan_results)],
-        "coverage": {},
-        "artifacts": {},
-        "timings_s": {},
-    }
 
 
 def plan_status(case: Case, method: str, plan: dict, env) -> tuple[str, list[str]]:

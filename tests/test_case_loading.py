@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import trimesh
 
-from jointopt.case import case_summary, load_case
+from jointopt.case import load_case
+from jointopt.report.plan_json import case_summary
 from jointopt.constants import MESH_SLIVER_ANGLE_DEG
 from jointopt.geometry.meshes import min_triangle_angle_deg, to_manifold
 from jointopt.status import CaseError

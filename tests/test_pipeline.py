@@ -106,7 +106,7 @@ def test_failed_run_leaves_no_output(box_case, tmp_path, monkeypatch):
         raise RuntimeError("disk full")
 
     out = tmp_path / "o" / "rrt"
-    monkeypatch.setattr(pipeline.json, "dumps", boom)
+    monkeypatch.setattr(pipeline, "write_plan_json", boom)
     with pytest.raises(RuntimeError):
         solve(load_case(box_case), method="rrt", dose=False, out_dir=out)
     assert not out.exists()

@@ -20,7 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..constants import TOL
+from ..constants import (RRT_CHECK_SPACING_MM, RRT_ENTRY_CONNECT_ATTEMPTS, RRT_ENTRY_SAMPLE_PROBABILITY,
+                         RRT_MAX_ITERATIONS, RRT_STEP_MM, RRT_TIME_LIMIT_S, TOL)
 from ..geometry import arc_states, frozen, normalize, perpendicular, reachability_distance, sample_arc, steer
 from ..records import ArcPiece, Channel, DwellSegment, EntryZone, PlanResult
 from ..status import Status
@@ -46,13 +47,15 @@ class ArcSpace:
 
 @dataclass(frozen=True, slots=True)
 class RRTOptions:
-    step_mm: float = 6.0
-    max_iterations: int = 4000
-    time_limit_s: float = 3.0
-    entry_sample_probability: float = 0.15
-    entry_connect_attempts: int = 4
-    check_spacing_mm: float = 0.25
-    output_spacing_mm: float = TOL.axis_spacing_mm
+    """Tunables of one arc-RRT run; the defaults are the case's ``planner`` defaults (constants.RRT_*)."""
+
+    step_mm: float = RRT_STEP_MM
+    max_iterations: int = RRT_MAX_ITERATIONS
+    time_limit_s: float = RRT_TIME_LIMIT_S
+    entry_sample_probability: float = RRT_ENTRY_SAMPLE_PROBABILITY
+    entry_connect_attempts: int = RRT_ENTRY_CONNECT_ATTEMPTS
+    check_spacing_mm: float = RRT_CHECK_SPACING_MM
+    output_spacing_mm: float = TOL.axis_spacing_mm  # internal: the axis spacing plan.json promises
 
     @classmethod
     def from_planner_spec(cls, spec) -> "RRTOptions":

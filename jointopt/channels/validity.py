@@ -18,7 +18,7 @@ import trimesh
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from ..constants import ENTRY_EXEMPT_EXTRA_CLEARANCES
+from ..constants import ENTRY_EXEMPT_EXTRA_CLEARANCES, GRID_ERROR_SAFETY_FACTOR, OBSTACLE_SPACING_MM
 from ..records import EntryZone, MeshData
 
 _BIG = 1e3
@@ -143,8 +143,8 @@ def build_clearance_field(walls: WallModel, *, spacing_mm: float, band_mm: float
     sel = (np.abs(approx) < band_mm - spacing_mm) & (walls.height_mm(pts) >= 0)
     pts = pts[sel][:n_error_samples]
     err = float(np.abs(field(pts) - walls.clearance_mm(pts, band_mm=band_mm)).max()) if len(pts) else spacing_mm
-    # a sample maximum underestimates the true maximum: keep a 25 % safety factor
-    return ClearanceField(lo, float(spacing_mm), values, float(band_mm), 1.25 * err, walls)
+    # a sample maximum underestimates the true maximum: keep a safety factor
+    return ClearanceField(lo, float(spacing_mm), values, float(band_mm), GRID_ERROR_SAFETY_FACTOR * err, walls)
 
 
 class ChannelObstacles:
@@ -153,7 +153,7 @@ class ChannelObstacles:
     ``min_distance`` is a lower bound on the distance to the true polylines after the point-sampling
     correction sqrt(d^2 - (s/2)^2)."""
 
-    def __init__(self, spacing_mm: float = 0.25):
+    def __init__(self, spacing_mm: float = OBSTACLE_SPACING_MM):
         self.spacing_mm = spacing_mm
         self._chunks: list[np.ndarray] = []
         self._tree: cKDTree | None = None

@@ -3,6 +3,8 @@ written by :mod:`jointopt.outdir` (atomic, never deletes a foreign file); the pr
 :mod:`jointopt.printable`."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 PLAN_SCHEMA = "jointopt.plan/1"
@@ -32,3 +34,65 @@ def segment_dict(s) -> dict:
 
 def _finite_or_none(x):
     return float(x) if np.isfinite(x) else None
+
+
+def case_summary(case) -> dict:
+    """Small JSON-able description of a case (for plan.json)."""
+    return {
+        "name": case.name,
+        "file": str(case.path),
+        "targets": {t.name: {"prescription_gy": t.prescription_gy, "volume_cm3": t.mesh.volume_mm3 / 1000}
+                    for t in case.targets},
+        "oars": {o.name: {"d2cc_limit_gy": o.d2cc_limit_gy, "volume_cm3": o.mesh.volume_mm3 / 1000}
+                 for o in case.oars},
+        "entry": {"center_mm": case.entry.center_mm.tolist(), "normal": case.entry.normal.tolist(),
+                  "radius_mm": case.entry.radius_mm},
+        "contours": {
+            "overlaps": [{"structure": o.structure, "with": o.with_, "volume_mm3": o.volume_mm3,
+                          "depth_mm": o.depth_mm, "action": o.action, "pieces": o.pieces,
+                          "pieces_dropped": o.pieces_dropped} for o in case.overlaps],
+            "cleaning": {c.field: {"file": c.file, "faces_before": c.faces_before, "faces_after": c.faces_after,
+                                   "min_angle_before_deg": c.min_angle_before_deg,
+                                   "min_angle_after_deg": c.min_angle_after_deg,
+                                   "vertices_welded": c.vertices_welded, "faces_dropped": c.faces_dropped,
+                                   "edges_collapsed": c.edges_collapsed, "edges_flipped": c.edges_flipped,
+                                   "changed": c.changed, "reverted": c.reverted} for c in case.cleaning},
+        },
+    }
+
+
+def plan_record(case, method: str, layout, cands, env) -> dict:
+    """The plan.json record of one layout (stages add their records under their keys; see docs/plan-format.md)."""
+    ch = case.channel
+    n_dwell = int(sum(len(c.dwell_positions_mm) for c in layout.channels))
+    return {
+        "schema": PLAN_SCHEMA,
+        "case": case_summary(case),
+        "method": method,
+        "seed": case.planner.seed,
+        "channel": {"diameter_mm": ch.diameter_mm, "min_bend_radius_mm": ch.min_bend_radius_mm,
+                    "wall_mm": ch.wall_mm, "max_entry_angle_deg": ch.max_entry_angle_deg},
+        "dwell": {"step_mm": case.dwell.step_mm, "source": case.dwell.source,
+                  "air_kerma_strength_U": case.dwell.air_kerma_strength_U},
+        "stats": {"segments": len(layout.segments), "reached": len(layout.channels), "dwell_positions": n_dwell,
+                  "marked_faces": cands.marked_faces, "marked_voxels": int(len(cands.voxel_points_mm)),
+                  "voxels_covered_fraction": cands.coverage_fraction,
+                  "clearance_grid_error_mm": env.field.error_mm, "planner_margin_mm": env.margin_mm},
+        "channels": [channel_dict(c) for c in layout.channels],
+        "segments": [segment_dict(s) for s in layout.segments],
+        "unreached": [{"segment": int(s), "reason": r} for s, r in layout.unreached],
+        "notes": [*case.notes, *layout.notes],
+        "planner": [{"segment": int(s.id), "status": r.status.value, "iterations": r.iterations,
+                     "time_s": r.time_s, "tree_size": r.tree_size}
+                    for s, r in zip(layout.segments, layout.plan_results)],
+        "coverage": {},
+        "artifacts": {},
+        "timings_s": {},
+    }
+
+
+def write_plan_json(plan: dict, directory) -> None:
+    """The only writer of plan.json (strict JSON: no NaN or Infinity)."""
+    from pathlib import Path
+
+    (Path(directory) / "plan.json").write_text(json.dumps(plan, indent=1, allow_nan=False))
