@@ -102,9 +102,13 @@ def test_same_seed_same_plan(open_box, planner):
 def test_every_seed_gives_a_verified_channel(open_box, planner):
     """Planner and verification agree (entry angle on the first chord, self-clearance at 0.1 mm)."""
     case, env = open_box
+    solved = 0
     for seed in range(8):
         for seg in (_segment([-5, 0, 45], [10, 0, 45]), _segment([12, 0, 35], [12, 0, 50])):
             res = PLANNERS[planner](case, env, seg, seed)
             if res.status == Status.EXACT_SOLUTION:
+                solved += 1
                 viol, _ = verify_channels(case, [res.channel])
                 assert viol == [], (seed, viol)
+    # these two segments in an open box are easy: most seeds must solve, or the agreement above proves nothing
+    assert solved >= 12, f"only {solved} of 16 plans solved"
