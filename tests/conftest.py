@@ -64,6 +64,30 @@ def write_case(tmp: Path, *, implant: trimesh.Trimesh, targets: dict, oars: dict
 _DELETE = object()
 
 
+def split_edges(mesh: trimesh.Trimesh, frac: float = 1e-5, *, dent_mm: float = 0.0) -> trimesh.Trimesh:
+    """Split every edge of a matching (no two in one face) at ``frac`` of its length, splitting both faces, the
+    new vertex moved ``dent_mm`` inwards: needle triangles (smallest angle ~1e-3 deg) on a watertight surface
+    within ``dent_mm`` of the original, what booleans leave (with a dent, their normals point anywhere)."""
+    V = list(np.asarray(mesh.vertices, dtype=float))
+    F = [list(map(int, f)) for f in mesh.faces]
+    vn = np.asarray(mesh.vertex_normals)
+    half = {(f[k], f[(k + 1) % 3]): i for i, f in enumerate(F) for k in range(3)}
+    used: set[int] = set()
+    for (a, b), fi in list(half.items()):
+        gi = half[(b, a)]
+        if a > b or fi in used or gi in used:
+            continue
+        used.update((fi, gi))
+        n = vn[a] + vn[b]
+        V.append(V[a] + frac * (V[b] - V[a]) - dent_mm * n / max(np.linalg.norm(n), 1e-12))
+        p = len(V) - 1
+        c = next(x for x in F[fi] if x not in (a, b))
+        d = next(x for x in F[gi] if x not in (a, b))
+        F[fi], F[gi] = [a, p, c], [b, p, d]
+        F += [[p, b, c], [p, a, d]]
+    return trimesh.Trimesh(np.array(V), np.array(F), process=False)
+
+
 @pytest.fixture
 def box_case(tmp_path):
     """An open 40 x 40 x 60 mm box implant (base at z = 0) with a small target beside its +x wall."""

@@ -16,7 +16,7 @@ from jointopt.constants import MESH_SLIVER_ANGLE_DEG
 from jointopt.geometry.meshes import min_triangle_angle_deg, to_manifold
 from jointopt.status import CaseError
 
-from conftest import box_mesh, write_case
+from conftest import split_edges, box_mesh, write_case
 
 
 def _cylinder_implant():
@@ -135,27 +135,6 @@ def test_target_overlapping_oar_kept_with_note(tmp_path):
     assert any(n.startswith("tumor and bladder overlap by") for n in case.notes)
     ov = case_summary(case)["contours"]["overlaps"]
     assert [(x["structure"], x["with"], x["action"]) for x in ov] == [("tumor", "bladder", "kept")]
-
-
-def split_edges(mesh: trimesh.Trimesh, frac: float = 1e-5) -> trimesh.Trimesh:
-    """Split every edge of a matching (no two in one face) at ``frac`` of its length, splitting both faces:
-    needle triangles (smallest angle ~1e-3 deg) on a geometrically identical, watertight surface."""
-    V = list(np.asarray(mesh.vertices, dtype=float))
-    F = [list(map(int, f)) for f in mesh.faces]
-    half = {(f[k], f[(k + 1) % 3]): i for i, f in enumerate(F) for k in range(3)}
-    used: set[int] = set()
-    for (a, b), fi in list(half.items()):
-        gi = half[(b, a)]
-        if a > b or fi in used or gi in used:
-            continue
-        used.update((fi, gi))
-        p = len(V)
-        V.append(V[a] + frac * (V[b] - V[a]))
-        c = next(x for x in F[fi] if x not in (a, b))
-        d = next(x for x in F[gi] if x not in (a, b))
-        F[fi], F[gi] = [a, p, c], [b, p, d]
-        F += [[p, b, c], [p, a, d]]
-    return trimesh.Trimesh(np.array(V), np.array(F), process=False)
 
 
 def test_sliver_implant_is_cleaned(tmp_path):

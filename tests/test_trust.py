@@ -13,34 +13,12 @@ import trimesh
 import yaml
 
 from jointopt.testing import phantoms
+
+from conftest import split_edges
 from jointopt.case import load_case
 from jointopt.geometry.meshes import from_manifold, to_manifold
 from jointopt.pipeline import solve
 
-
-
-def dented_split(mesh: trimesh.Trimesh, frac: float, dent_mm: float) -> trimesh.Trimesh:
-    """Split each edge of a matching at ``frac`` of its length, the new vertex moved ``dent_mm`` inwards: needle
-    triangles whose normals point anywhere, on a watertight surface within ``dent_mm`` of the original (what
-    booleans leave). Before the cleaning on load, these implants planned no dwell position at all."""
-    V = list(np.asarray(mesh.vertices, dtype=float))
-    F = [list(map(int, f)) for f in mesh.faces]
-    vn = np.asarray(mesh.vertex_normals)
-    half = {(f[k], f[(k + 1) % 3]): i for i, f in enumerate(F) for k in range(3)}
-    used: set[int] = set()
-    for (a, b), fi in list(half.items()):
-        gi = half[(b, a)]
-        if a > b or fi in used or gi in used:
-            continue
-        used.update((fi, gi))
-        n = vn[a] + vn[b]
-        V.append(V[a] + frac * (V[b] - V[a]) - dent_mm * n / np.linalg.norm(n))
-        p = len(V) - 1
-        c = next(x for x in F[fi] if x not in (a, b))
-        d = next(x for x in F[gi] if x not in (a, b))
-        F[fi], F[gi] = [a, p, c], [b, p, d]
-        F += [[p, b, c], [p, a, d]]
-    return trimesh.Trimesh(np.array(V), np.array(F), process=False)
 
 
 def _narrow(tmp: Path) -> tuple[Path, dict, trimesh.Trimesh]:
@@ -83,7 +61,7 @@ def test_sliver_implant_plans_like_its_clean_twin(tmp_path, frac, dent_mm):
     for variant in ("clean", "slivers"):
         path, doc, implant = _narrow(tmp_path / variant)
         if variant == "slivers":
-            dented_split(implant, frac, dent_mm).export(path.parent / doc["implant"]["mesh"])
+            split_edges(implant, frac, dent_mm=dent_mm).export(path.parent / doc["implant"]["mesh"])
         plan, _ = solve(load_case(path), method="rrt", dose=False)
         plans[variant] = plan
     clean, sliver = plans["clean"], plans["slivers"]
