@@ -14,6 +14,9 @@ import trimesh
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from .constants import (DOSE_TIME_LIMIT_S, LP_SEQUENCE_ROUNDS, PENALTY_MAX_TARGET_FACTOR, PENALTY_W_MODULATION,
+                        PENALTY_W_OAR_OVER, PENALTY_W_TARGET_OVER, PENALTY_W_TARGET_UNDER, SELECTION_MIP_REL_GAP,
+                        SELECTION_TIME_LIMIT_S)
 from .constants import (RRT_CHECK_SPACING_MM, RRT_ENTRY_CONNECT_ATTEMPTS, RRT_ENTRY_SAMPLE_PROBABILITY,
                         RRT_MAX_ITERATIONS, RRT_STEP_MM, RRT_TIME_LIMIT_S)
 from .constants import (REFINE_BEND_WEIGHT_MM2, REFINE_CLEARANCE_WEIGHT, REFINE_CONSTR_VIOL_TOL,
@@ -137,18 +140,18 @@ class DoseSpec(_Block):
     body_margin_mm: PosFloat = 15.0  # the tissue sample covers the targets' and implant's box plus this
     optimizer: str = "lp"  # "lp" (IPSA penalty LP, Alterovitz 2006) or "dose_volume" (IPIP MILP, hard D2cc)
     solver: str = "HIGHS"  # HIGHS (LP and MILP) or CLARABEL (LP only)
-    w_target_under: NonNegFloat = 5.0
-    w_target_over: NonNegFloat = 0.5
-    w_oar_over: NonNegFloat = 5.0
-    w_modulation: NonNegFloat = 0.05  # dwell-time modulation restriction between neighbours in a channel
-    max_target_factor: Annotated[float, Field(ge=1)] = 1.5  # target dose above this x prescription is penalized
+    w_target_under: NonNegFloat = PENALTY_W_TARGET_UNDER
+    w_target_over: NonNegFloat = PENALTY_W_TARGET_OVER
+    w_oar_over: NonNegFloat = PENALTY_W_OAR_OVER
+    w_modulation: NonNegFloat = PENALTY_W_MODULATION  # dwell-time modulation restriction between neighbours in a channel
+    max_target_factor: Annotated[float, Field(ge=1)] = PENALTY_MAX_TARGET_FACTOR  # target dose above this x prescription is penalized
     max_dwell_time_s: PosFloat = 60.0  # upper bound per dwell (T_max of the dose-volume model)
     max_optimization_points: Annotated[int, Field(gt=0)] = 3000  # per structure, in the dose-volume MILP
     v150_max_percent: Annotated[float, Field(gt=0, le=100)] | None = None  # dose-volume: hot-spot cap per target
-    dose_volume_method: str = "lp_sequence"  # "lp_sequence" (all dose points, jointopt.dvlp) or "milp"
-    lp_rounds: Annotated[int, Field(gt=0)] = 8  # rounds of the LP sequence
+    dose_volume_method: str = "lp_sequence"  # "lp_sequence" (all dose points, jointopt.dose.optimize.lp_sequence) or "milp"
+    lp_rounds: Annotated[int, Field(gt=0)] = LP_SEQUENCE_ROUNDS  # rounds of the LP sequence
     lp_polish: NonNegFloat = 0.5  # final LP counts target dose up to (1 + this) x prescription (lifts D90); 0 = off
-    time_limit_s: PosFloat = 60.0
+    time_limit_s: PosFloat = DOSE_TIME_LIMIT_S
 
     @field_validator("optimizer")
     @classmethod
@@ -181,9 +184,9 @@ class SelectionSpec(_Block):
     max_channels: Annotated[int, Field(gt=0)] = 16  # channel budget
     max_points: Annotated[int, Field(gt=0)] = 1000  # dose points per structure while selecting (subsampled)
     price_top: Annotated[int, Field(gt=0)] = 4  # column generation: best-priced candidates evaluated per round
-    min_gain_percent: NonNegFloat = 0.1  # ... a channel is added only if it lifts V100 (pooled) by this much
-    time_limit_s: PosFloat = 30.0  # per MILP solve
-    mip_gap: Annotated[float, Field(ge=0, lt=1)] = 1e-3
+    min_gain_percent: NonNegFloat = 0.1  # ... a channel is added only if it lifts the objective (the mean of the targets' V100) by this much
+    time_limit_s: PosFloat = SELECTION_TIME_LIMIT_S  # per MILP solve
+    mip_gap: Annotated[float, Field(ge=0, lt=1)] = SELECTION_MIP_REL_GAP
     max_iterations: Annotated[int, Field(gt=0)] = 4  # joint loop: MILP -> channels -> no-good cuts
     precheck_iterations: Annotated[int, Field(gt=0)] = 400  # quick obstacle-free RRT: reachable at all?
     refine: bool = True  # CasADi refinement of all channels (joint, sequential fallback)
@@ -213,7 +216,8 @@ class RefineSpec(_Block):
     max_rounds: Annotated[int, Field(gt=0)] = REFINE_MAX_ROUNDS  # trust-region rounds per program
     piece_length_mm: PosFloat = REFINE_PIECE_LENGTH_MM  # arc pieces of the initial guess
     min_piece_length_mm: PosFloat = REFINE_MIN_PIECE_LENGTH_MM  # piece-length bounds while optimising
-    max_piece_length_mm: PosFloat = REFINE_MAX_PIECE_LENGTH_MM
+    # (validated even when left out: the order check below runs on it)
+    max_piece_length_mm: Annotated[float, Field(gt=0, validate_default=True)] = REFINE_MAX_PIECE_LENGTH_MM
     tol: PosFloat = REFINE_TOL  # IPOPT tol
     constr_viol_tol: PosFloat = REFINE_CONSTR_VIOL_TOL  # IPOPT constr_viol_tol
     extra_clearance_mm: NonNegFloat = REFINE_EXTRA_CLEARANCE_MM  # on top of the rule's clearance and the margin
@@ -227,8 +231,8 @@ class RefineSpec(_Block):
     def _piece_order(cls, v: float, info) -> float:
         lo, mid = info.data.get("min_piece_length_mm"), info.data.get("piece_length_mm")
         if lo is not None and mid is not None and not lo <= mid <= v:
-            raise ValueError(f"expected min_piece_length_mm <= piece_length_mm <= max_piece_length_mm "
-                             f"(got {lo:g} <= {mid:g} <= {v:g})")
+            raise ValueError(f"expected min_piece_length_mm ({lo:g}) <= piece_length_mm ({mid:g}) <= "
+                             "max_piece_length_mm")
         return v
 
     @field_validator("joint_seed")
@@ -242,6 +246,26 @@ class RefineSpec(_Block):
 class BaselinesSpec(_Block):
     ring: RingSpec = RingSpec()
     linear: LinearSpec = LinearSpec()
+
+
+class TandemSpec(_Block):
+    """An intrauterine tandem: a straight tube that leaves the implant through the cervical os into the uterine
+    canal (a guide: docs/case-format.md). Its lumen has the channel diameter."""
+
+    length_mm: PosFloat = 40.0  # beyond the os
+    os_mm: Vec3 | None = None  # on the implant surface; default: where the cavity axis leaves the distal end
+    direction: Vec3 | None = None  # unit vector into the uterus; default: the cavity axis (inward entry normal)
+
+
+class InterstitialSpec(_Block):
+    """Interstitial needles: a curvature-constrained guide inside the implant, then straight in tissue
+    (docs/case-format.md). Their lumens have the channel diameter."""
+
+    max_needles: Annotated[int, Field(ge=0)] = 6  # the budget, separate from selection.max_channels
+    max_depth_mm: PosFloat = 40.0  # needle length beyond the implant surface
+    oar_margin_mm: NonNegFloat = 5.0  # least distance from a needle's axis (in tissue) to any OAR surface
+    separation_mm: PosFloat = 5.0  # least distance between two needles (and a needle and the tandem) in tissue
+    max_exit_angle_deg: Annotated[float, Field(ge=0, lt=90)] = 45.0  # to the outward surface normal at the exit
 
 
 class CaseSpec(_Block):
@@ -259,6 +283,8 @@ class CaseSpec(_Block):
     selection: SelectionSpec = SelectionSpec()
     contours: ContoursSpec = ContoursSpec()
     refine: RefineSpec = RefineSpec()
+    tandem: TandemSpec | None = None
+    interstitial: InterstitialSpec | None = None
 
     @field_validator("name")
     @classmethod
@@ -432,6 +458,8 @@ def _build(spec: CaseSpec, path: Path) -> Case:
     targets, oars, overlaps = _contours(targets, oars, tm, spec.contours, label)
     notes = tuple(n for n in (_cleaning_note(c) for c in cleaning) if n) + tuple(o_.note for o_ in overlaps)
     entry = EntryZone(frozen(center), frozen(normal), float(spec.entry.radius_mm))
+    if spec.tandem is not None:
+        _check_tandem(spec.tandem, tm, entry, label)
     return Case(spec.name, spec.description, path.resolve(), spec, implant, voids, entry, targets, oars,
                 notes, tuple(o_.record for o_ in overlaps), tuple(cleaning))
 
@@ -515,6 +543,32 @@ def _check_stl(p: Path, rel: str, field: str, label: str) -> None:
     if size < 84 + 50 * n:
         raise CaseError(f"{label}: {field}: truncated binary STL {rel}: header says {n} triangles "
                         f"({84 + 50 * n} bytes), the file has {size} bytes")
+
+
+def _check_tandem(spec: TandemSpec, implant: trimesh.Trimesh, entry: EntryZone, label: str) -> None:
+    """The tandem's direction is a unit vector, its os on the implant surface, and it points out of the implant
+    there (the default os is where the cavity axis leaves the implant)."""
+    if spec.direction is not None:
+        n = float(np.linalg.norm(spec.direction))
+        if not abs(n - 1.0) <= TOL.unit_normal:
+            raise CaseError(f"{label}: tandem.direction: expected a unit vector, got length {n:.6g}")
+    d = entry.inward if spec.direction is None else np.asarray(spec.direction, dtype=float) / n
+    if spec.os_mm is None:
+        from .channels.guides import axis_exit
+
+        try:
+            os_mm = axis_exit(implant, entry.center_mm, entry.inward)
+        except ValueError:
+            raise CaseError(f"{label}: tandem.os_mm: the cavity axis never leaves the implant; give os_mm") from None
+    else:
+        os_mm = np.asarray(spec.os_mm, dtype=float)
+        _, dist, _ = trimesh.proximity.closest_point(implant, os_mm[None])
+        if dist[0] > TOL.entry_center_surface_mm:
+            raise CaseError(f"{label}: tandem.os_mm: expected a point on the implant surface (within "
+                            f"{TOL.entry_center_surface_mm} mm), got one {dist[0]:.3g} mm away")
+    inside = implant.contains(np.array([os_mm - 1.0 * d, os_mm + 1.0 * d]))
+    if not (inside[0] and not inside[1]):
+        raise CaseError(f"{label}: tandem.direction: expected a direction out of the implant at the os")
 
 
 def _load_mesh(base: Path, rel: str, field: str, label: str) -> tuple[MeshData, MeshCleaning]:

@@ -150,5 +150,24 @@ DOSE_MIP_REL_GAP = 5e-4
 #: the selection MILP (``selection.strategy: milp``): time limit per solve (s) and relative MIP gap
 SELECTION_TIME_LIMIT_S = 30.0
 SELECTION_MIP_REL_GAP = 1e-3
-#: column generation's reachability pre-check: time limit of the quick obstacle-free arc-RRT per segment (s)
-PRECHECK_TIME_LIMIT_S = 0.15
+#: random stream of the dose stage's subsample of the dose points for the dose-volume MILP
+#: (``dose.max_optimization_points``): ``[seed, RNG_DOSE_MILP_POINTS]``
+RNG_DOSE_MILP_POINTS = 13
+
+# ------------------------------------------------------------------ guides (tandem, needles)
+#: the lead (the straight stretch before a guide's exit, exempt from the wall clearance) is searched in steps
+#: of this, up to the maximum (mm)
+GUIDE_LEAD_STEP_MM = 0.25
+GUIDE_LEAD_MAX_MM = 15.0
+#: the arc-RRT plans a guide to a straight proxy segment this long behind the lead (mm)
+GUIDE_PROXY_MM = 1.0
+#: a guide's lumen is extended this far beyond its exit so the boolean opens it cleanly (mm)
+GUIDE_EXIT_OVERSHOOT_MM = 2.0
+RNG_GUIDES = 17  # guides planned by the arc-RRT: [seed, RNG_GUIDES, channel id]
+#: needles: tissue rules checked at points this far apart (mm); candidates per target: this many exit points,
+#: each with this many directions (towards the centroid and towards points spread over the target, on a grid
+#: of this spacing)
+NEEDLE_CHECK_SPACING_MM = 0.1
+NEEDLE_EXITS_PER_TARGET = 24
+NEEDLE_DIRECTIONS_PER_EXIT = 5
+NEEDLE_TARGET_GRID_MM = 2.0

@@ -23,26 +23,6 @@ VERIFY_SPACING_MM = 0.1
 
 
 # --------------------------------------------------------------------------------------------- coverage
-def grid_points_in_mesh(mesh: trimesh.Trimesh, spacing_mm: float) -> np.ndarray:
-    """Points of a regular grid (spacing ``spacing_mm``, cell-centred on the mesh's box) inside a closed mesh.
-
-    Returns (k, 3). A mesh smaller than one cell still yields its centroid, so no target is ever empty.
-    """
-    lo, hi = mesh.bounds
-    n = np.maximum(1, np.floor((hi - lo) / spacing_mm).astype(int))
-    start = 0.5 * (lo + hi) - 0.5 * (n - 1) * spacing_mm
-    axes = [start[i] + spacing_mm * np.arange(n[i]) for i in range(3)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
-    import igl
-
-    inside = np.asarray(igl.fast_winding_number(np.asarray(mesh.vertices, dtype=np.float64),
-                                                np.asarray(mesh.faces, dtype=np.int64), grid)) > 0.5
-    pts = grid[inside]
-    if len(pts) == 0:
-        pts = np.asarray(mesh.centroid)[None]
-    return pts
-
-
 def coverage_radii(target_points_mm: np.ndarray, dwell_positions_mm: np.ndarray,
                    ns=COVERAGE_NS) -> dict[int, float | None]:
     """Smallest delta (mm) with Q(n, delta) = 100 % for each n; ``None`` when there are fewer than n dwells."""
@@ -125,19 +105,26 @@ def verify_channels(case, channels, *, check_spacing_mm: float = VERIFY_SPACING_
             k = int(np.argmin(np.where(bend_ok, np.inf, radii)))
             viol.append(f"channel {cid}: bend radius {radii[k]:.3f} mm below {ch.min_bend_radius_mm} mm "
                         f"at {np.round(axis[k + 1], 2).tolist()}")
-        # clearance from the implant surface and voids, exact, on a dense resampling of the axis
+        # clearance from the implant surface and voids, exact, on a dense resampling of the axis (a guide: up to
+        # its lead; the lead pierces the wall at the exit by design, the tissue part has its own rules)
         dense = densify_polyline(axis, check_spacing_mm)
-        clear = walls.clearance_mm(dense)
-        height = walls.height_mm(dense)
+        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+        walled = np.ones(len(dense), dtype=bool)
+        inside = np.ones(len(dense), dtype=bool)
+        kind = getattr(c, "kind", "implant")
+        if kind != "implant":
+            gv, walled, inside = _guide_rules(case, c, dense, s)
+            viol += [f"channel {cid} ({kind}): {v}" for v in gv]
+        clear = walls.clearance_mm(dense[walled]) if walled.any() else np.full(1, np.inf)
+        height = walls.height_mm(dense[inside])
         cmin = float(clear.min())
         if cmin < ch.clearance_mm - TOL.verify_distance_mm:
             k = int(np.argmin(clear))
             viol.append(f"channel {cid}: clearance {cmin:.3f} mm below {ch.clearance_mm} mm "
-                        f"(diameter/2 + wall) at {np.round(dense[k], 2).tolist()}")
+                        f"(diameter/2 + wall) at {np.round(dense[walled][k], 2).tolist()}")
         if height.min() < -TOL.entry_plane_mm:
             viol.append(f"channel {cid}: axis leaves the implant through the base ({height.min():.3f} mm)")
         # self-clearance: parts of the same channel farther apart along it than pi/2 * sep keep sep
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
         pairs = cKDTree(dense).query_pairs(ch.separation_mm - TOL.verify_distance_mm, output_type="ndarray")
         if len(pairs) and np.any(np.abs(s[pairs[:, 0]] - s[pairs[:, 1]]) > np.pi / 2 * ch.separation_mm):
             viol.append(f"channel {cid}: the channel comes closer than {ch.separation_mm} mm to itself")
@@ -149,6 +136,7 @@ def verify_channels(case, channels, *, check_spacing_mm: float = VERIFY_SPACING_
             if dd.max() > TOL.dwell_on_axis_mm:
                 viol.append(f"channel {cid}: a dwell position lies {dd.max():.3g} mm off the channel axis")
         checks.append(ChannelCheck(cid, cmin, rmin, ang, float(seg_len.sum())))
+    viol += guide_separation_violations(case, channels)
     # separation between channels
     for i in range(len(axes)):
         for j in range(i + 1, len(axes)):
@@ -158,3 +146,102 @@ def verify_channels(case, channels, *, check_spacing_mm: float = VERIFY_SPACING_
                 viol.append(f"channels {ci} and {cj}: axes {d:.3f} mm apart, below {ch.separation_mm} mm "
                             f"(diameter + wall)")
     return viol, checks
+
+
+def _guide_rules(case, c, dense: np.ndarray, s: np.ndarray):
+    """The rules of a guide (tandem, needle) beyond the implant's: the exit lies on the axis and on the implant
+    surface, pointing out of it; from the start of the lead on, the axis is straight; beyond the exit it lies in
+    tissue, its length is the case's, its tip outside every OAR. Returns ``(violations, walled, inside)``: the
+    masks of the dense axis points the wall-clearance rule and the base-plane rule apply to."""
+    import igl
+
+    out: list[str] = []
+    exit_mm = None if getattr(c, "exit_mm", None) is None else np.asarray(c.exit_mm, dtype=float).reshape(3)
+    if exit_mm is None:
+        return ["a guide without exit_mm"], np.ones(len(dense), bool), np.ones(len(dense), bool)
+    lead = float(getattr(c, "lead_mm", 0.0))
+    if points_to_polyline_distance(exit_mm[None], dense)[0] > TOL.dwell_on_axis_mm:
+        out.append(f"exit_mm {np.round(exit_mm, 3).tolist()} is not on the axis")
+    k = int(np.argmin(np.linalg.norm(dense - exit_mm, axis=1)))
+    s_exit = s[k] + float((exit_mm - dense[k]) @ _unit(dense[min(k + 1, len(dense) - 1)] - dense[max(k - 1, 0)]))
+    walled = s <= s_exit - lead + 1e-9
+    inside = s <= s_exit + 1e-9
+    V = np.asarray(case.implant.vertices_mm, dtype=np.float64)
+    F = np.asarray(case.implant.faces, dtype=np.int64)
+    d_exit, fi, _, _ = igl.signed_distance(exit_mm[None], V, F)
+    if abs(float(d_exit[0])) > TOL.entry_center_surface_mm:
+        out.append(f"the exit lies {abs(float(d_exit[0])):.3g} mm off the implant surface")
+    tip = dense[-1]
+    direction = (tip - exit_mm) / max(np.linalg.norm(tip - exit_mm), 1e-12)
+    normal = np.cross(V[F[fi[0], 1]] - V[F[fi[0], 0]], V[F[fi[0], 2]] - V[F[fi[0], 0]])
+    normal /= np.linalg.norm(normal)
+    if direction @ normal <= 0:
+        out.append("the tissue part does not point out of the implant at the exit")
+    run = dense[s >= s_exit - lead - 1e-9]
+    off = points_to_polyline_distance(run, np.array([run[0], run[-1]])) if len(run) > 2 else np.zeros(1)
+    if off.max() > TOL.dwell_on_axis_mm:
+        out.append(f"the lead and tissue part are not straight (a point {off.max():.3g} mm off the line)")
+    tissue = dense[s > s_exit + 0.05]
+    if len(tissue):
+        w = np.asarray(igl.fast_winding_number(V, F, np.ascontiguousarray(tissue)))
+        if np.any(w > 0.5):
+            out.append("the tissue part re-enters the implant")
+    length = float(s[-1] - s_exit)
+    expected = _guide_length_mm(case, c.kind)
+    if expected is not None and abs(length - expected) > TOL.verify_distance_mm:
+        out.append(f"tissue length {length:.3f} mm, the case says {expected:g} mm")
+    from .channels.needles import exit_angle_deg, tissue_violations
+
+    pose = _pose(c.kind, exit_mm, direction, length)
+    out += tissue_violations(case, pose, spec=case.spec.interstitial) if c.kind == "needle" or case.oars else []
+    if c.kind == "needle":
+        spec = case.spec.interstitial
+        ang = exit_angle_deg(case.implant.to_trimesh(), pose)
+        if spec is None:
+            out.append("a needle in a case without an interstitial block")
+        elif ang > spec.max_exit_angle_deg + TOL.verify_entry_angle_deg:
+            out.append(f"exit angle {ang:.2f} deg exceeds interstitial.max_exit_angle_deg {spec.max_exit_angle_deg:g}")
+    return out, walled, inside
+
+
+def _pose(kind, exit_mm, direction, length_mm):
+    from .channels.guides import GuidePose
+
+    return GuidePose(kind, exit_mm, direction, float(length_mm))
+
+
+def _guide_length_mm(case, kind: str) -> float | None:
+    if kind == "tandem":
+        return None if case.spec.tandem is None else float(case.spec.tandem.length_mm)
+    return None
+
+
+def guide_separation_violations(case, channels) -> list[str]:
+    """Needles keep ``interstitial.separation_mm`` in tissue from each other and from the tandem."""
+    from .channels.needles import _tissue_distance
+
+    guides = []
+    for c in channels:
+        if getattr(c, "kind", "implant") == "implant" or getattr(c, "exit_mm", None) is None:
+            continue
+        axis = np.asarray(c.axis_mm, dtype=float)
+        e = np.asarray(c.exit_mm, dtype=float)
+        length = float(np.linalg.norm(axis[-1] - e))
+        guides.append((int(c.id), c.kind, _pose(c.kind, e, _unit(axis[-1] - e), length)))
+    out = []
+    spec = case.spec.interstitial
+    for i in range(len(guides)):
+        for j in range(i + 1, len(guides)):
+            (ci, ki, pi), (cj, kj, pj) = guides[i], guides[j]
+            if "needle" not in (ki, kj) or spec is None:
+                continue
+            d = _tissue_distance(pi, pj)
+            if d < spec.separation_mm - TOL.verify_distance_mm:
+                out.append(f"channels {ci} and {cj} ({ki}, {kj}): {d:.3f} mm apart in tissue, below "
+                           f"interstitial.separation_mm {spec.separation_mm:g}")
+    return out
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 0 else v

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import tempfile
 import time
+from dataclasses import replace
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
@@ -15,18 +16,20 @@ import numpy as np
 from .constants import RNG_CANDIDATES, RNG_ENVIRONMENT
 
 from .candidates import generate_candidates
-from .dosimetry import plan_dose
+from .dose.stage import plan_dose
 from .case import Case
-from .evaluate import COVERAGE_NS, coverage_radii, grid_points_in_mesh, verify_channels
+from .evaluate import COVERAGE_NS, coverage_radii, verify_channels
+from .geometry.meshes import grid_points_in_mesh
 from .report.plan_json import plan_record, write_plan_json
 from .report.summary import summary_markdown
 from .report.outdir import OutputTarget, check_target, staged_output
 from .report.printable import (CHANNELS_STL, IMPLANT_3MF, IMPLANT_STL, build_printable, check_written, print_orientation,
-                        write_printable)
+                               printed_axis, write_printable)
 from .channels import build_environment
+from .channels.guides import plan_guides
 from .channels.layout import plan_layout
 from .channels.baselines import plan_linear, plan_ring
-from .joint import plan_optimized
+from .select import plan_optimized
 
 METHODS = ("ring", "linear", "rrt", "optimized")
 #: methods whose channels are printed into the implant (and so must pass verification)
@@ -84,16 +87,22 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
     if progress and method == "rrt":
         progress("start", 0, len(cands.segments), None)
     with timer.stage("channels"):
+        guides, guide_notes, guide_unreached = ((), (), ())
+        if method in PRINTED:
+            guides, guide_notes, guide_unreached = plan_guides(case, env, seed=seed)
         if method == "rrt":
             layout = plan_layout(case, env, cands.segments, seed=seed, method=method,
-                                 reserve_segments=case.planner.reserve_segments,
+                                 reserve_segments=case.planner.reserve_segments, fixed=guides,
                                  progress=(lambda k, r: progress("segment", k, len(cands.segments), r)) if progress else None)
         elif method == "optimized":
-            layout, sel_record = plan_optimized(case, env, cands, seed=seed)
+            layout, sel_record = plan_optimized(case, env, cands, seed=seed, fixed=guides)
         elif method == "linear":
-            layout = plan_linear(case, env, cands)
+            layout = plan_linear(case, env, cands, fixed=guides)
         else:
             layout = plan_ring(case, env)
+        if guide_notes or guide_unreached:
+            layout = replace(layout, notes=(*guide_notes, *(f"{g} not placed: {why}" for g, why in guide_unreached),
+                                            *layout.notes))
     refine_record = None
     if method == "optimized" and case.spec.selection.refine and layout.channels:
         with timer.stage("refine"):
@@ -112,8 +121,9 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
                 c["min_clearance_mm"] = by_id[c["id"]].min_clearance_mm
         plan["verification"] = {"passed": not viol, "violations": viol}
         with timer.stage("implant"):
-            printable = build_printable(case.implant.to_trimesh(), [c.axis_mm for c in layout.channels],
-                                        case.channel.diameter_mm, entry=case.entry, wall_mm=case.channel.wall_mm)
+            printed = [printed_axis(c.axis_mm, c.exit_mm) for c in layout.channels]
+            printable = build_printable(case.implant.to_trimesh(), printed, case.channel.diameter_mm,
+                                        entry=case.entry, wall_mm=case.channel.wall_mm)
     else:
         plan["verification"] = {"passed": None, "violations": [],
                                 "note": "applicator channels are not printed; the implant rules do not apply"}
@@ -133,8 +143,7 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
         if printable is not None:
             with timer.stage("write"):
                 names = write_printable(printable, stage)
-                plan["printable"] = check_written(printable, stage, names, [c.axis_mm for c in layout.channels],
-                                                  [c.id for c in layout.channels])
+                plan["printable"] = check_written(printable, stage, names, printed, [c.id for c in layout.channels])
                 plan["printable"]["orientation"] = print_orientation(case.entry)
         plan["artifacts"] = {"implant_mesh": IMPLANT_STL if IMPLANT_STL in names else None,
                              "implant_3mf": IMPLANT_3MF if IMPLANT_3MF in names else None,
@@ -154,16 +163,20 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
 
 def _refine(case: Case, env, layout):
     """CasADi refinement of every channel (joint, sequential fallback); unverified ones keep the RRT path."""
-    from dataclasses import replace
-
-    from .refine import refine_channels
+    from .channels.refine import RefineOptions, refine_channels
+    from .status import Status
 
     segs = {s.id: s for s in layout.segments}
-    chans = list(layout.channels)
-    results, stats = refine_channels(case, env, chans, [segs.get(c.segment_id) for c in chans], joint=True)
-    new = [r.channel for r in results]
-    record = dict(stats)
-    record["channels"] = [{"id": int(c.id), "status": r.status, "reason": r.reason, "iterations": int(r.iterations),
+    guides = [c for c in layout.channels if c.kind != "implant"]  # fixed: only the implant's channels move
+    chans = [c for c in layout.channels if c.kind == "implant"]
+    results, stats = refine_channels(case, env, chans, [segs.get(c.segment_id) for c in chans],
+                                     options=RefineOptions.from_spec(case.spec.refine), joint=True,
+                                     fixed_axes=[g.axis_mm for g in guides])
+    new = guides + [r.channel for r in results]
+    # (statuses as their plan.json values)
+    record = {k: (v.value if isinstance(v, Status) else v) for k, v in stats.items()}
+    record["channels"] = [{"id": int(c.id), "status": r.status.value, "reason": r.reason,
+                           "iterations": int(r.iterations),
                            "replaced_by_rrt": bool(r.replaced_by_rrt), "initial_length_mm": float(r.initial_length_mm),
                            "final_length_mm": float(r.final_length_mm)} for c, r in zip(chans, results)]
     return replace(layout, channels=tuple(new)), record

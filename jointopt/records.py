@@ -109,7 +109,10 @@ class Channel:
     dwell_positions_mm: np.ndarray  # (d, 3), tip side first
     dwell_directions: np.ndarray  # (d, 3) unit tangent at each dwell, pointing towards the tip
     pieces: tuple[ArcPiece, ...]
-    origin: str = "rrt"  # which stage produced the geometry ("rrt", "linear", "ring", "refined", ...)
+    origin: str = "rrt"  # which stage produced the geometry ("rrt", "linear", "ring", "refined", "guide", ...)
+    kind: str = "implant"  # "implant" (inside the implant to a dwell segment), "tandem" or "needle" (guides)
+    exit_mm: np.ndarray | None = None  # guides: where the axis leaves the implant surface (the guide hole)
+    lead_mm: float = 0.0  # guides: the straight stretch before the exit exempt from the wall clearance
 
     @property
     def length_mm(self) -> float:
@@ -129,6 +132,9 @@ class ChannelAxis:
     id: int
     axis_mm: np.ndarray
     dwell_positions_mm: np.ndarray
+    kind: str = "implant"
+    exit_mm: np.ndarray | None = None
+    lead_mm: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,3 +160,13 @@ class Layout:
     segments: tuple[DwellSegment, ...]
     plan_results: tuple[PlanResult, ...] = ()
     notes: tuple[str, ...] = ()
+
+
+def finite_or_none(x) -> float | None:
+    """``float(x)``, or None when ``x`` is NaN, infinite or not a number (plan.json has no NaN): the one helper
+    for every number a record or report may hold as "not available"."""
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if np.isfinite(x) else None

@@ -73,9 +73,12 @@ class _Dwell(_Read):
 
 class _PlanChannel(_Read):
     id: Annotated[int, Field(strict=True)]
+    kind: Literal["implant", "tandem", "needle", "applicator"] = "implant"
     axis_mm: Annotated[list[Point], Field(min_length=2)]
     dwell_positions_mm: list[Point]
     dwell_times_s: Optional[list[Number]]
+    exit_mm: Optional[Point] = None  # guides (tandem, needle): where the axis leaves the implant
+    lead_mm: Finite = 0.0
 
 
 class _Artifacts(_Read):
@@ -154,7 +157,10 @@ def verify_plan_file(plan_path: str | Path, case_path: str | Path | None = None)
         from .records import ChannelAxis
 
         axes = [ChannelAxis(int(c["id"]), np.asarray(c["axis_mm"], dtype=float),
-                            np.asarray(c.get("dwell_positions_mm") or np.zeros((0, 3)), dtype=float).reshape(-1, 3))
+                            np.asarray(c.get("dwell_positions_mm") or np.zeros((0, 3)), dtype=float).reshape(-1, 3),
+                            kind=c.get("kind", "implant"),
+                            exit_mm=None if c.get("exit_mm") is None else np.asarray(c["exit_mm"], dtype=float),
+                            lead_mm=float(c.get("lead_mm", 0.0)))
                 for c in raw["channels"]]
         rule_viol, checks = verify_channels(case, axes)
         viol += rule_viol
@@ -264,9 +270,10 @@ def _dwell_times(spec: PlanSpec, case) -> tuple[list[str], str]:
 def _printable_files(spec: PlanSpec, case, directory: Path) -> tuple[list[str], list[str]]:
     """Reload every printable file named in ``artifacts`` and check it against the implant minus the lumens
     recomputed from the case implant and the plan's axes."""
-    from .report.printable import build_printable, check_mesh_file
+    from .report.printable import build_printable, check_mesh_file, printed_axis
 
-    axes = [np.asarray(c.axis_mm, dtype=float) for c in spec.channels]
+    axes = [printed_axis(np.asarray(c.axis_mm, dtype=float), None if c.exit_mm is None else np.asarray(c.exit_mm))
+            for c in spec.channels]
     art = spec.artifacts
     out: list[str] = []
     lines: list[str] = []
@@ -285,9 +292,10 @@ def _printable_files(spec: PlanSpec, case, directory: Path) -> tuple[list[str], 
             out.append(f"{name}: file named in artifacts.{key} not found in {directory.resolve()}")
             continue
         if key == "channels_mesh":
-            rec = check_mesh_file(f, expected_bodies=p.n_lumens, expected_volume_mm3=p.lumens_volume_mm3,
+            rec = check_mesh_file(f, expected_bodies=(1, p.n_lumens), expected_volume_mm3=p.lumens_volume_mm3,
                                   expected_what="union of the lumens")
-            what = f"{p.n_lumens} lumen bodies, volume {p.lumens_volume_mm3:.1f} mm^3 (the union of the lumens)"
+            what = (f"1 to {p.n_lumens} lumen bodies (overshoots outside the base may merge), volume "
+                    f"{p.lumens_volume_mm3:.1f} mm^3 (the union of the lumens)")
         else:
             rec = check_mesh_file(f, expected_bodies=1, expected_volume_mm3=p.volume_mm3, open_axes_mm=axes)
             what = (f"1 body, volume {p.volume_mm3:.1f} mm^3 (case implant minus {p.n_lumens} lumen(s)), "

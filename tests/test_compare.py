@@ -9,7 +9,8 @@ import pytest
 
 from jointopt.case import load_case
 from jointopt.report.compare import dose_metrics
-from jointopt.evaluate import coverage_radii, grid_points_in_mesh
+from jointopt.evaluate import coverage_radii
+from jointopt.geometry.meshes import grid_points_in_mesh
 
 from conftest import GYN1, ROOT
 

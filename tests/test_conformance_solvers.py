@@ -1,12 +1,17 @@
-"""Solver conformance kit for jointopt.selection.
+"""Solver conformance kit for jointopt.dose.optimize and the selection MILP.
 
 A list of small problems whose optimum is known (by hand, or by brute-force
 enumeration done here, independently of the module's model code) that EVERY
 backend must reproduce to a stated tolerance:
 
 * ("HIGHS", "MILP"): selection MILPs (brute force over y, v, u, w with an LP
-  per pattern solved by scipy.optimize.linprog) and set-cover MILPs (brute
-  force over subsets).
+  per pattern solved by scipy.optimize.linprog), and the dose-volume problems
+  through ``optimize(problem, "dose_volume_milp")``.
+* ("LINPROG", "LP sequence"): the dose-volume problems through
+  ``optimize(problem, "dose_volume_lp")`` (the optimizer every bundled case
+  uses). Dose-volume problems are checked on the returned dwell times with the
+  dose-volume histogram's own thresholds (:func:`lp_sequence.evaluate`): the
+  point must be feasible and reach the known optimal V100 (mean over targets).
 * ("HIGHS", "LP") and ("CLARABEL", "LP"): dwell-time LPs (hand optima and
   arrangement-vertex enumeration), each in the primal and the dual
   formulation, and the LP relaxations of the selection MILPs (reference LP
@@ -28,24 +33,33 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from jointopt.selection import (
-    LPWeights,
-    SelectionOptions,
-    Structure,
-    optimize_dwell_times,
-    select_segments,
-    select_segments_set_cover,
-)
+from jointopt.dose.optimize import METHODS, DoseProblem, optimize
+from jointopt.dose.optimize.dose_volume import SelectionOptions
+from jointopt.dose.optimize.lp_sequence import DVProblem, evaluate
+from jointopt.dose.optimize.penalty_lp import LPWeights as _LPWeights
+from jointopt.dose.optimize.penalty_lp import optimize_dwell_times
+from jointopt.dose.optimize.problem import DoseStructure as Structure
+from jointopt.select.milp import select_segments
+from jointopt.status import Status
+
+
+def LPWeights(**kw):
+    """The kit's weights: 1 / 0.5 / 1 (modulation 0.05, factor 1.5) unless given (the hand optima use them)."""
+    return _LPWeights(**{"w_target_under": 1.0, "w_target_over": 0.5, "w_oar_over": 1.0, "w_modulation": 0.05,
+                         "max_factor": 1.5, **kw})
 
 # backend -> problem kinds it must solve
 BACKENDS = {
-    ("HIGHS", "MILP"): ("milp", "setcover"),
+    ("HIGHS", "MILP"): ("milp", "dv"),
     ("HIGHS", "LP"): ("lp", "relax"),
     ("CLARABEL", "LP"): ("lp", "relax"),
+    ("LINPROG", "LP sequence"): ("dv",),
 }
+#: the optimize() method each backend runs on dose-volume ("dv") problems
+DV_METHOD = {("HIGHS", "MILP"): "dose_volume_milp", ("LINPROG", "LP sequence"): "dose_volume_lp"}
 # absolute objective tolerance per solver (HiGHS: simplex / B&B with mip_rel_gap=0 and its
 # default mip_abs_gap 1e-6; Clarabel: interior point, default tolerances 1e-8 relative)
-TOL = {"HIGHS": 2e-6, "CLARABEL": 2e-5}
+TOL = {"HIGHS": 2e-6, "CLARABEL": 2e-5, "LINPROG": 1e-9}
 
 
 # --------------------------------------------------------------------------
@@ -278,23 +292,6 @@ def relaxation_reference(case):
     return -res.fun
 
 
-def setcover_bruteforce(sets, n_vox, conflicts, max_channels, mode, forbidden=()):
-    S = len(sets)
-    budget = S if max_channels is None else max_channels
-    best = None
-    for sub in selection_feasible_subsets(S, budget, conflicts, (), forbidden):
-        cov = set().union(*[set(sets[s]) for s in sub]) if sub else set()
-        if mode == "max_coverage":
-            key = (len(cov), -len(sub))
-            val = len(cov) - len(sub) / (S + 1)
-            if best is None or key > best[0]:
-                best = (key, val)
-        elif len(cov) == n_vox:
-            if best is None or len(sub) < best[1]:
-                best = (None, float(len(sub)))
-    return None if best is None else best[1]
-
-
 # --------------------------------------------------------------------------
 # the problems
 # --------------------------------------------------------------------------
@@ -303,7 +300,7 @@ def setcover_bruteforce(sets, n_vox, conflicts, max_channels, mode, forbidden=()
 @dataclass
 class Case:
     name: str
-    kind: str  # "lp" | "milp" (also yields "relax") | "setcover"
+    kind: str  # "lp" | "milp" (also yields "relax") | "dv"
     targets: list = field(default_factory=list)
     oars: list = field(default_factory=list)
     segments: list = field(default_factory=list)
@@ -350,7 +347,7 @@ def random_milp_case(seed, *, n_seg=3, per=1, m_t=3, m_o=2, v150=None, **kw):
 
 W1 = LPWeights(max_factor=1.0)
 CASES = [
-    # dwell-time LPs with hand optima (see tests/test_selection.py for the derivations)
+    # dwell-time LPs with hand optima (see tests/test_dose_optimize.py for the derivations)
     Case("lp-one-dwell", "lp", [tgt([[0.5]], [1.0], 7.0)], options=W1, expected=0.0,
          expected_t=(14.0,)),
     Case("lp-two-dwell-oar", "lp", [tgt([[0.8, 1.0]], [1.0], 10.0), oar([[1.0, 0.5]], [1.0], 2.0)],
@@ -366,7 +363,7 @@ CASES = [
          options=LPWeights(), expected=2.0, expected_t=(10.0,)),
     *[random_lp_case(s, 2) for s in range(4)],
     *[random_lp_case(s, 3) for s in range(4, 7)],
-    # selection MILPs (hand): see tests/test_selection.py
+    # selection MILPs (hand): see tests/test_select_milp.py
     Case("milp-conflict", "milp", [tgt([[1.0, 0.0], [0.0, 1.0], [0.0, 1.0]], [1, 1, 1], 10.0)],
          [], [[0], [1]], dict(max_dwell_time_s=20.0, conflicts=[(0, 1)]),
          SelectionOptions(threshold_margin=0.0, mip_rel_gap=0.0),
@@ -377,17 +374,35 @@ CASES = [
     random_milp_case(4, n_seg=2, per=2, m_t=3, m_o=2, forbidden_segments=[1]),
     random_milp_case(5, n_seg=3, m_o=0, v150=0.34),
     random_milp_case(6, fixed_segments=[2], max_channels=2),
-    # set cover
-    Case("setcover-max", "setcover", kwargs=dict(
-        sets=[[0, 1, 2], [2, 3], [3, 4], [0, 4], [1]], n=5, conflicts=[(0, 3)], max_channels=2,
-        mode="max_coverage")),
-    Case("setcover-max-budget1", "setcover", kwargs=dict(
-        sets=[[0, 1], [2, 3, 4], [4, 5]], n=6, conflicts=[], max_channels=1,
-        mode="max_coverage")),
-    Case("setcover-all", "setcover", kwargs=dict(
-        sets=[[0, 1], [1, 2], [2, 3], [3, 0], [0, 2], [1, 3]], n=4, conflicts=[(0, 2)],
-        max_channels=None, mode="cover_all")),
 ]
+
+def dv_case(name, t_rates, o_rates=(), *, rx=7.0, lim=4.0, allow=0.0, T=60.0, v150=None, expected, milp=True):
+    """A dose-volume problem (unit point volumes) with its known optimal mean V100. ``milp=False``: a problem the
+    MILP does not apply to (its allowance is ``<=``, the histogram's D_allowance is strict: a point of exactly
+    the allowance's volume above the limit already breaks it)."""
+    tg = [tgt(np.asarray(a, float), np.ones(len(a)), rx) for a in t_rates]
+    og = [oar(np.asarray(b, float), np.ones(len(b)), lim, allowance=allow) for b in o_rates]
+    return Case(name, "dv", tg, og, kwargs=dict(max_dwell_time_s=T, v150_max_fraction=v150, milp=milp),
+                expected=expected)
+
+
+DV_CASES = [
+    dv_case("dv-one-point", [[[0.5]]], expected=1.0),
+    # dwell 0 covers point 0 but gives the OAR 7 Gy (limit 4, no allowance); dwell 1 covers point 1 only
+    dv_case("dv-oar-decides", [[[1.0, 0.0], [0.0, 1.0]]], [[[1.0, 0.0]]], expected=0.5),
+    dv_case("dv-oar-allowance-strict", [[[1.0, 0.0], [0.0, 1.0]]], [[[1.0, 0.0]]], allow=1.0, expected=0.5,
+            milp=False),
+    dv_case("dv-oar-allowance", [[[1.0, 0.0], [0.0, 1.0]]], [[[1.0, 0.0]]], allow=1.5, expected=1.0),
+    # one dwell, points at 0.4 / 0.2 / 0.12 / 0.1 Gy/s, at most 25 % of the target >= 10.5 Gy: t in [35, 52.5] s
+    # covers 2 of 4 with 1 hot
+    dv_case("dv-v150-cap", [[[0.4], [0.2], [0.12], [0.1]]], v150=0.25, expected=0.5),
+    # two targets, an OAR that takes one dwell only (5 Gy each at coverage, limit 7.5): the small target alone
+    # (V100 1) beats 2 of the large target's 3 points in the mean over targets ((1 + 0) / 2 > (0 + 2/3) / 2);
+    # a pooled-volume objective would choose the large one (2/4 > 1/4) and fail here
+    dv_case("dv-mean-weighting", [[[1.0, 0.0]], [[0.0, 1.0], [0.0, 1.0], [0.0, 0.0]]], [[[0.5, 0.5]]], rx=10.0,
+            lim=7.5, T=20.0, expected=0.5),
+]
+CASES += DV_CASES
 
 
 def params():
@@ -397,6 +412,8 @@ def params():
         for backend, supported in BACKENDS.items():
             for kind in kinds:
                 if kind not in supported:
+                    continue
+                if kind == "dv" and DV_METHOD[backend] == "dose_volume_milp" and not case.kwargs["milp"]:
                     continue
                 forms = ("primal", "dual") if kind == "lp" else (None,)
                 for form in forms:
@@ -422,10 +439,6 @@ def reference(case, kind):
             _REF_CACHE[key] = milp_bruteforce(case)
         elif kind == "relax":
             _REF_CACHE[key] = relaxation_reference(case)
-        else:
-            k = case.kwargs
-            _REF_CACHE[key] = setcover_bruteforce(k["sets"], k["n"], k["conflicts"],
-                                                  k["max_channels"], k["mode"])
     return _REF_CACHE[key]
 
 
@@ -460,16 +473,17 @@ def test_backend_reproduces_known_optimum(case, backend, kind, form):
             assert r.objective >= reference(case, "milp") - tol
         else:
             check_selection_feasible(case, r)
-    else:
-        k = case.kwargs
-        r = select_segments_set_cover(k["sets"], k["n"], k["conflicts"], k["max_channels"],
-                                      mode=k["mode"], solver=solver)
-        assert r.status == "optimal"
-        assert r.objective == pytest.approx(ref, abs=tol)
-        chosen = set(r.selected.tolist())
-        assert not any(a in chosen and b in chosen for a, b in k["conflicts"])
-        if k["max_channels"] is not None:
-            assert len(chosen) <= k["max_channels"]
+    else:  # dose-volume: the optimize() method of this backend
+        kw = case.kwargs
+        prob = DoseProblem(tuple(case.targets), tuple(case.oars), kw["max_dwell_time_s"], kw["v150_max_fraction"])
+        plan = optimize(prob, DV_METHOD[backend],
+                        milp_options=SelectionOptions(mip_rel_gap=0.0, epsilon_time=1e-6, time_limit_s=30.0))
+        assert plan.status in (Status.OPTIMAL, Status.FEASIBLE)  # the LP sequence proves no optimality
+        dvp = DVProblem.from_structures(case.targets, case.oars, max_dwell_time_s=kw["max_dwell_time_s"],
+                                        v150_max_fraction=kw["v150_max_fraction"])
+        obj, _, feasible = evaluate(dvp, np.asarray(plan.dwell_times_s))
+        assert feasible
+        assert obj == pytest.approx(ref, abs=tol)
 
 
 def check_selection_feasible(case, r):
@@ -500,8 +514,10 @@ def test_non_mip_backend_refuses_milp(solver):
     case = next(c for c in CASES if c.kind == "milp")
     with pytest.raises(ValueError, match="MIP-capable solvers: HIGHS"):
         select_segments(case.targets, case.oars, case.segments, solver=solver, **case.kwargs)
-    with pytest.raises(ValueError, match="MIP-capable solvers: HIGHS"):
-        select_segments_set_cover([[0]], 1, solver=solver)
+
+
+def test_every_dose_volume_method_is_in_the_kit():
+    assert set(DV_METHOD.values()) == set(METHODS) - {"penalty_lp"}  # the penalty LP: kind "lp"
 
 
 def test_unknown_backend_is_refused():

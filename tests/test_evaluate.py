@@ -5,7 +5,8 @@ import numpy as np
 import trimesh
 from hypothesis import given, strategies as st
 
-from jointopt.evaluate import coverage_curve, coverage_radii, grid_points_in_mesh
+from jointopt.evaluate import coverage_curve, coverage_radii
+from jointopt.geometry.meshes import grid_points_in_mesh
 from jointopt.geometry import rotation_between
 
 

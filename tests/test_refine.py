@@ -10,7 +10,12 @@ import pytest
 
 pytest.importorskip("casadi")
 
-from jointopt.case import load_case  # noqa: E402
+import dataclasses  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+from jointopt import pipeline  # noqa: E402
+from jointopt.case import RefineSpec, load_case  # noqa: E402
 from jointopt.geometry import dwell_positions_on_segment  # noqa: E402
 from jointopt.evaluate import verify_channels  # noqa: E402
 from jointopt.geometry import arc_end, frozen, polyline_polyline_distance  # noqa: E402
@@ -19,10 +24,13 @@ from jointopt.channels.layout import plan_layout  # noqa: E402
 from jointopt.channels.rrt import ArcRRT, ArcSpace, RRTOptions, make_channel  # noqa: E402
 from jointopt.channels.validity import ClearanceField  # noqa: E402
 from jointopt.records import ArcPiece, DwellSegment  # noqa: E402
-from jointopt.refine import RefineOptions, RefineResult, _Grid, refine_channel, refine_channels  # noqa: E402
-from jointopt.status import Status  # noqa: E402
+from jointopt.channels.refine import RefineOptions, RefineResult, refine_channel, refine_channels  # noqa: E402
+from jointopt.channels.refine.grid import ClearanceGrid  # noqa: E402
+from jointopt.channels.refine.options import CASE_KEYS  # noqa: E402
+from jointopt.records import Layout  # noqa: E402
+from jointopt.status import CaseError, Status, worst  # noqa: E402
 
-from conftest import GYN1  # noqa: E402
+from conftest import GYN1, box_mesh, write_case  # noqa: E402
 
 R_MIN = 10.0
 
@@ -84,7 +92,7 @@ def bend_seed(open_box):
 # --------------------------------------------------------------------------------------------- interpolant
 def test_linear_interpolant_matches_the_planner_grid(open_box, rng):
     case, env = open_box
-    grid = _Grid(env, [np.array([[-10.0, -10, 0], [10, 10, 50]])], RefineOptions(interpolation="linear"))
+    grid = ClearanceGrid(env, [np.array([[-10.0, -10, 0], [10, 10, 50]])], RefineOptions(interpolation="linear"))
     pts = grid.valid_lo + rng.random((2000, 3)) * (grid.valid_hi - grid.valid_lo)
     got = np.asarray(grid.clr.map(len(pts))(pts.T)).ravel()
     assert np.max(np.abs(got - env.field(pts))) < 1e-9
@@ -106,7 +114,7 @@ def test_cubic_interpolant_reproduces_linear_fields_and_measures_its_margin(rng)
     walls = SimpleNamespace(height_mm=lambda p: np.asarray(p)[:, 2] + 1.0, clearance_mm=lambda p, band_mm: lin(p))
     fld = ClearanceField(origin, spacing, values, 50.0, 0.01, walls)
     env = SimpleNamespace(field=fld, walls=walls, margin_mm=0.06)
-    grid = _Grid(env, [np.array([[-3.0, -3, 3], [3, 3, 20]])], RefineOptions(box_padding_mm=4.0))
+    grid = ClearanceGrid(env, [np.array([[-3.0, -3, 3], [3, 3, 20]])], RefineOptions(box_padding_mm=4.0))
     pts = grid.valid_lo + rng.random((1000, 3)) * (grid.valid_hi - grid.valid_lo)
     got = np.asarray(grid.clr.map(len(pts))(pts.T)).ravel()
     assert np.max(np.abs(got - lin(pts))) < 1e-9
@@ -121,7 +129,7 @@ def test_straight_corridor_gives_a_straight_channel(open_box):
     seed = _s_curve(seg)
     assert _verified(case, [seed])[0] == []
     res = refine_channel(case, env, seed, seg, [])
-    assert isinstance(res, RefineResult)
+    assert isinstance(res, RefineResult) and isinstance(res.status, Status)
     assert res.status == "optimal" and not res.replaced_by_rrt, res.reason
     ch = res.channel
     assert ch.origin == "refined" and np.allclose(ch.axis_mm[-1], seg.tip_mm)
@@ -176,7 +184,18 @@ def test_refinement_never_breaks_a_rule(open_box, start, tip, seed):
     rrt = _rrt(case, env, seg, seed)
     res = refine_channel(case, env, rrt, seg, [])
     assert _verified(case, [res.channel])[0] == []
-    assert res.final_length_mm <= rrt.length_mm + 1e-9
+    # (was "final length <= the RRT's", which holds by construction: a refined channel that is not shorter is
+    # replaced by the RRT path.) Instead: the record describes the returned geometry; no channel is shorter than
+    # its tip's height above the base plane (any curve from the plane to the tip is at least that long); and an
+    # RRT path more than 1 mm above that bound is refined, and shortened by more than 1 mm (seed 3's RRT path is
+    # already the straight line and is kept).
+    bound = float(np.dot(np.asarray(seg.tip_mm) - case.entry.center_mm, case.entry.inward))
+    assert res.final_length_mm >= bound - 1e-6
+    if rrt.length_mm > bound + 1.0:
+        assert not res.replaced_by_rrt and res.status.solved, res.reason
+        assert res.final_length_mm < rrt.length_mm - 1.0
+    assert res.final_length_mm == pytest.approx(res.channel.length_mm, abs=1e-9)
+    assert res.initial_length_mm == pytest.approx(rrt.length_mm, abs=1e-9)
     assert res.replaced_by_rrt == (res.channel is rrt)
 
 
@@ -244,10 +263,64 @@ def test_several_channels_keep_their_separation(open_box, three_channels, joint)
     assert stats["final_length_mm"] <= stats["initial_length_mm"] + 1e-9
     assert stats["final_length_mm"] < stats["initial_length_mm"] - 1.0  # the RRT paths are not optimal
     assert stats["replaced"] == sum(r.replaced_by_rrt for r in results)
+    # one status for the set: the worst of the channels' (never a comma-joined string)
+    assert isinstance(stats["status"], Status) and stats["status"] == worst(r.status for r in results)
     if joint:
         # seeded with the sequential result, the joint program keeps every channel within the sequential length
         assert stats["final_length_mm"] <= stats["sequential_length_mm"] + 1e-6
         assert stats["iterations"] == stats["sequential_iterations"] + stats["joint_iterations"]
+
+
+# --------------------------------------------------------------------------------------------- the case's refine block
+def test_refine_block_defaults_are_the_options_defaults():
+    assert set(CASE_KEYS) == set(RefineSpec.model_fields)
+    assert RefineOptions.from_spec(RefineSpec()) == RefineOptions() == RefineOptions.from_spec(None)
+
+
+def _box_case_file(tmp_path, refine: dict):
+    target = box_mesh([5, 10, 10], [25, 0, 40])
+    return write_case(tmp_path, implant=box_mesh([40, 40, 60], [0, 0, 30]), targets={"t": (target, 7.0)},
+                      overrides={"refine": refine})
+
+
+def test_case_refine_block_reaches_the_refinement(tmp_path, open_box, bend_seed):
+    """A ``refine:`` block in the case file reaches RefineOptions and, through ``pipeline._refine``, the
+    refinement record: an iteration limit of 3 stops IPOPT where the defaults solve to optimality."""
+    case_file = load_case(_box_case_file(tmp_path, {"max_iter": 3, "time_limit_s": 20.0}))
+    assert case_file.spec.refine.max_iter == 3 and case_file.spec.refine.time_limit_s == 20.0
+    opts = RefineOptions.from_spec(case_file.spec.refine)
+    assert opts == dataclasses.replace(RefineOptions(), max_iter=3, time_limit_s=20.0)
+    case, env = open_box
+    seg, seed = bend_seed
+    layout = Layout("rrt", (seed,), (), (seg,))
+    records = {}
+    file_spec = case.spec.model_copy(update={"refine": case_file.spec.refine})
+    for name, spec in (("default", case.spec), ("file", file_spec)):
+        _, rec = pipeline._refine(dataclasses.replace(case, spec=spec), env, layout)
+        assert type(rec["status"]) is str and type(rec["channels"][0]["status"]) is str  # plan.json values
+        records[name] = rec["channels"][0]
+    assert records["default"]["status"] == "optimal" and records["default"]["iterations"] > 3
+    assert records["file"]["status"] == "iteration_limit"
+    assert 0 < records["file"]["iterations"] <= 3  # (one round: an iteration limit ends the rounds)
+
+
+@pytest.mark.parametrize("refine, message", [
+    ({"max_iterations": 5}, "refine.max_iterations: unknown key"),
+    ({"piece_length_mm": 6.0}, "refine.max_piece_length_mm: expected min_piece_length_mm"),
+    ({"joint_seed": "joint"}, "refine.joint_seed: expected 'sequential' or 'rrt'"),
+])
+def test_bad_refine_block_is_a_one_line_case_error(tmp_path, refine, message):
+    path = _box_case_file(tmp_path, refine)
+    with pytest.raises(CaseError) as err:
+        load_case(path)
+    assert message in str(err.value) and "\n" not in str(err.value)
+    if "unknown key" in message:  # the command line: exit code 2, one line, nothing written
+        r = subprocess.run([sys.executable, "-m", "jointopt.cli", "solve", str(path), "--out", str(tmp_path / "out")],
+                           capture_output=True, text=True)
+        assert r.returncode == 2, r.stdout + r.stderr
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], r.stderr
+        assert not (tmp_path / "out").exists()
 
 
 # --------------------------------------------------------------------------------------------- gyn1

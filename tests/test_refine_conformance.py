@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("casadi")
 
 from jointopt.evaluate import verify_channels  # noqa: E402
-from jointopt.refine import RefineOptions, refine_channel  # noqa: E402
+from jointopt.channels.refine import RefineOptions, refine_channel  # noqa: E402
 
 from test_conformance_planners import _arc_rrt, _segment  # noqa: E402
 

@@ -19,6 +19,8 @@ dwell positions are its newly reached candidates projected onto its axis.
 """
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import trimesh
 
@@ -26,6 +28,7 @@ from ..constants import TIP_TO_FIRST_DWELL_MM, TOL
 from ..geometry import frozen, normalize, perpendicular, segment_segment_distance
 from . import ChannelObstacles
 from ..records import ArcPiece, Channel, Layout
+from .guides import KIND_APPLICATOR, axis_exit, tandem_pose
 
 
 def _straight_channel(cid: int, seg_id: int, start, tip, dwell_pos, origin: str) -> Channel:
@@ -41,16 +44,21 @@ def _straight_channel(cid: int, seg_id: int, start, tip, dwell_pos, origin: str)
 
 
 # ------------------------------------------------------------------------------------------------ linear
-def plan_linear(case, env, candidates) -> Layout:
+def plan_linear(case, env, candidates, *, fixed: tuple[Channel, ...] = ()) -> Layout:
+    """Straight channels from E (greedy maximum coverage of the candidate dwell positions); ``fixed`` channels
+    (guides) come first and are obstacles."""
     segs = candidates.segments
     ch = case.channel
     spec = case.spec.baselines.linear
     if not segs:
-        return Layout("linear", (), (), (), notes=("no candidate dwell positions",))
+        return Layout("linear", tuple(fixed), (), (), notes=("no candidate dwell positions",))
     D = np.vstack([s.dwell_positions_mm for s in segs])
     owner = np.concatenate([[s.id] * len(s.dwell_positions_mm) for s in segs])
     E = _entry_grid(case.entry, spec.entry_grid_mm)
-    checker = env.checker(ChannelObstacles(), case.planner.check_spacing_mm)
+    obstacles = ChannelObstacles()
+    for f in fixed:
+        obstacles.add_polyline(f.axis_mm)
+    checker = env.checker(obstacles, case.planner.check_spacing_mm)
     cos_a = np.cos(np.radians(ch.max_entry_angle_deg))
     lines = []  # (k, i, start, tip, reached indices)
     for k, e in enumerate(E):
@@ -76,7 +84,7 @@ def plan_linear(case, env, candidates) -> Layout:
             lines.append((k, int(i), e, e + s_tip * u, np.nonzero(near)[0]))
     reached = np.zeros(len(D), dtype=bool)
     chosen: list[tuple[np.ndarray, np.ndarray]] = []
-    channels: list[Channel] = []
+    channels: list[Channel] = list(fixed)
     while True:
         best = None
         for k, i, a, b, idx in lines:
@@ -126,10 +134,13 @@ def plan_ring(case, env) -> Layout:
     axis = entry.inward
     walls = env.walls
     implant = case.implant.to_trimesh()
+    tandem = tandem_pose(case)  # the case's own tandem, when it has one: the same tandem for both plans
     if spec.cervix_mm is not None:
         cervix = np.asarray(spec.cervix_mm, dtype=float)
+    elif tandem is not None:
+        cervix = np.asarray(tandem.exit_mm, dtype=float)
     else:
-        cervix = _axis_exit(implant, entry.center_mm, axis)
+        cervix = axis_exit(implant, entry.center_mm, axis)
     tube_r = spec.ring_tube_diameter_mm / 2
     ring_c = cervix - tube_r * axis  # the ring rests against the cervix
     R = spec.ring_diameter_mm / 2 - spec.source_path_inset_mm
@@ -149,14 +160,21 @@ def plan_ring(case, env) -> Layout:
         piece = ArcPiece(frozen(loop[0]), frozen(e2), frozen(-e1), 1.0 / R, 2 * np.pi * R)
         channels.append(Channel(0, -1, frozen(loop), frozen(ring_pos[fits]), frozen(ring_dir[fits]), (piece,), "ring"))
     notes.append(f"ring: {int(fits.sum())} of {n_ring} dwell positions inside the cavity")
-    # tandem: from the base centre along the axis, tip tandem_length beyond the ring plane
-    tip = ring_c + spec.tandem_length_mm * axis
+    # tandem: from the base centre along the axis, tip tandem_length beyond the ring plane (or the case's tandem:
+    # through its os, along its direction, its length beyond the os)
+    if tandem is not None and np.allclose(tandem.direction, axis, atol=1e-9):
+        tip = cervix + tandem.length_mm * axis
+    else:
+        tip = ring_c + spec.tandem_length_mm * axis
     L_t = float((tip - entry.center_mm) @ axis)
     s = L_t - TIP_TO_FIRST_DWELL_MM - step * np.arange(int(np.floor((L_t - TIP_TO_FIRST_DWELL_MM) / step)) + 1)
     tandem_pos = entry.center_mm + s[:, None] * axis
     keep = (tandem_pos - ring_c) @ axis > 0
     channels.append(_straight_channel(len(channels), -2, entry.center_mm, tip, tandem_pos[keep], "tandem"))
     notes.append(f"tandem: {int(keep.sum())} dwell positions beyond the ring plane")
+    if tandem is not None and not np.allclose(tandem.direction, axis, atol=1e-9):
+        notes.append("tandem: the ring applicator's tandem runs along the cavity axis; the case's tandem direction "
+                     "differs and is not used for the ring")
     # optional parallel catheters near the ring's outer diameter, from the base to the ring plane
     rc = spec.ring_diameter_mm / 2
     for j in range(spec.parallel_catheters):
@@ -170,17 +188,9 @@ def plan_ring(case, env) -> Layout:
         ok = walls.clearance_mm(pos) >= case.channel.diameter_mm / 2
         channels.append(_straight_channel(len(channels), -3 - j, start, ctip, pos[ok], "catheter"))
         notes.append(f"catheter {j}: {int(ok.sum())} dwell positions inside the cavity")
+    # the applicator's own source paths: not printed, not held to the implant's rules
+    channels = [replace(c, kind=KIND_APPLICATOR) for c in channels]
     return Layout("ring", tuple(channels), (), (), notes=tuple(notes))
-
-
-def _axis_exit(implant: trimesh.Trimesh, origin, direction) -> np.ndarray:
-    """First point where the ray from just inside E along the cavity axis leaves the implant."""
-    o = np.asarray(origin, dtype=float) + 1e-3 * direction
-    locs, idx, _ = implant.ray.intersects_location(o[None], np.asarray(direction)[None], multiple_hits=True)
-    if len(locs) == 0:
-        raise ValueError("the cavity axis never leaves the implant")
-    d = (locs - o) @ direction
-    return locs[np.argmin(np.where(d > 1e-6, d, np.inf))]
 
 
 __all__ = ["plan_linear", "plan_ring"]

@@ -7,7 +7,7 @@ from typing import Callable
 import numpy as np
 
 from ..constants import OBSTACLE_SPACING_MM, RNG_LAYOUT
-from ..records import DwellSegment, Layout, PlanResult
+from ..records import Channel, DwellSegment, Layout, PlanResult
 from .environment import Environment
 from .problem import make_planner, plan_segment
 from .validity import ChannelObstacles
@@ -19,13 +19,17 @@ def order_segments(segments, entry_center_mm) -> list[DwellSegment]:
 
 
 def plan_layout(case, env: Environment, segments, *, seed: int, method: str = "rrt",
-                reserve_segments: bool = True,
+                reserve_segments: bool = True, fixed: tuple[Channel, ...] = (),
                 progress: Callable[[int, PlanResult], None] | None = None) -> Layout:
     """Plan a channel for each segment. ``reserve_segments`` also keeps channels away from the segments still
-    to be planned (an addition to the seed, which only avoids channels already found)."""
+    to be planned (an addition to the seed, which only avoids channels already found). ``fixed`` channels (the
+    guides: tandem, needles) are placed first: they are obstacles from the start and the layout's first
+    channels; the planned ones are numbered after them."""
     ordered = order_segments(segments, case.entry.center_mm)
     placed = ChannelObstacles(spacing_mm=OBSTACLE_SPACING_MM)
-    channels, unreached, results = [], [], []
+    for ch in fixed:
+        placed.add_polyline(ch.axis_mm)
+    channels, unreached, results = list(fixed), [], []
     for k, seg in enumerate(ordered):
         obstacles = placed.copy_with(None)
         if reserve_segments:

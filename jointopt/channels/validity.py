@@ -259,6 +259,11 @@ class ValidityChecker:
         self._wall_req = float(np.hypot(clearance_mm + margin_mm, half))
         self._sep_req = float(np.hypot(separation_mm, half))
 
+    @property
+    def wall_requirement_mm(self) -> float:
+        """The grid clearance a sampled point needs (clearance + margin, with the sampling correction)."""
+        return self._wall_req
+
     def with_obstacles(self, obstacles: ChannelObstacles) -> "ValidityChecker":
         return ValidityChecker(self.field, clearance_mm=self.clearance_mm, separation_mm=self.separation_mm,
                                margin_mm=self.margin_mm, obstacles=obstacles,

@@ -6,7 +6,10 @@ Public API (units: mm for geometry, Gy and seconds for dose/time, U for air-kerm
 * :func:`dose_gy` -- (m,) Gy for given dwell times (chunked, never builds the full matrix);
 * :func:`along_away` -- dose rate per unit S_K (cGy h^-1 U^-1) on an along-away (z, y) grid in cm;
 * :func:`available_sources`, :func:`get_source`, :class:`TG43Source` -- the vendored source data;
-* :mod:`jointopt.dose.dvh` -- DVH metrics (V100, D90, D2cc, COIN, cumulative DVH).
+* :mod:`jointopt.dose.dvh` -- DVH metrics (V100, D90, D2cc, COIN, cumulative DVH);
+* :mod:`jointopt.dose.points` -- the dose points of a case and the one subsampler;
+* :mod:`jointopt.dose.optimize` -- dwell-time optimization, one entry ``optimize(problem, method)``;
+* :mod:`jointopt.dose.stage` -- the pipeline's dose stage, ``plan_dose(case, channels)``.
 
 Conventions are documented in :mod:`jointopt.dose.tg43`, :mod:`jointopt.dose.sources` and
 :mod:`jointopt.dose.dvh`.

@@ -1,6 +1,7 @@
 """Mesh booleans and channel lumens with manifold3d (float64 meshes; mm)."""
 from __future__ import annotations
 
+import igl
 import manifold3d
 import numpy as np
 import trimesh
@@ -291,3 +292,21 @@ def clip_outside(mesh: trimesh.Trimesh, body: trimesh.Trimesh, *, min_piece_mm3:
 def body_count(mesh: trimesh.Trimesh) -> int:
     """Number of separate closed bodies (connected components) of a closed mesh."""
     return len(to_manifold(mesh).decompose())
+
+
+def grid_points_in_mesh(mesh: trimesh.Trimesh, spacing_mm: float) -> np.ndarray:
+    """Points of a regular grid (spacing ``spacing_mm``, cell-centred on the mesh's box) inside a closed mesh.
+
+    Returns (k, 3). A mesh smaller than one cell still yields its centroid, so no target is ever empty.
+    """
+    lo, hi = mesh.bounds
+    n = np.maximum(1, np.floor((hi - lo) / spacing_mm).astype(int))
+    start = 0.5 * (lo + hi) - 0.5 * (n - 1) * spacing_mm
+    axes = [start[i] + spacing_mm * np.arange(n[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    inside = np.asarray(igl.fast_winding_number(np.asarray(mesh.vertices, dtype=np.float64),
+                                                np.asarray(mesh.faces, dtype=np.int64), grid)) > 0.5
+    pts = grid[inside]
+    if len(pts) == 0:
+        pts = np.asarray(mesh.centroid)[None]
+    return pts

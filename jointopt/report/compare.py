@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from .outdir import OutputTarget, check_target, staged_output
-from ..evaluate import COVERAGE_NS, coverage_curve, grid_points_in_mesh
+from ..evaluate import COVERAGE_NS, coverage_curve
+from ..geometry.meshes import grid_points_in_mesh
 from ..pipeline import COVERAGE_GRID_MM, solve
 from .plots import plot_coverage, plot_dvh, plot_layout
 

@@ -7,12 +7,15 @@ import json
 
 import numpy as np
 
+from ..records import finite_or_none
+
 PLAN_SCHEMA = "jointopt.plan/1"
 
 
 def channel_dict(ch, *, dwell_times_s=None, min_clearance_mm=None) -> dict:
     return {
         "id": int(ch.id),
+        "kind": ch.kind,
         "segment": int(ch.segment_id),
         "origin": ch.origin,
         "axis_mm": np.asarray(ch.axis_mm).tolist(),
@@ -20,10 +23,11 @@ def channel_dict(ch, *, dwell_times_s=None, min_clearance_mm=None) -> dict:
         "dwell_directions": np.asarray(ch.dwell_directions).tolist(),
         "dwell_times_s": None if dwell_times_s is None else [float(x) for x in dwell_times_s],
         "length_mm": ch.length_mm,
-        "min_bend_radius_mm": _finite_or_none(ch.min_bend_radius_mm),
+        "min_bend_radius_mm": finite_or_none(ch.min_bend_radius_mm),
         "min_clearance_mm": min_clearance_mm,
-        "pieces": [{"length_mm": p.length_mm, "bend_radius_mm": _finite_or_none(p.bend_radius_mm)}
+        "pieces": [{"length_mm": p.length_mm, "bend_radius_mm": finite_or_none(p.bend_radius_mm)}
                    for p in ch.pieces],
+        **({} if ch.exit_mm is None else {"exit_mm": np.asarray(ch.exit_mm).tolist(), "lead_mm": float(ch.lead_mm)}),
     }
 
 
@@ -32,8 +36,6 @@ def segment_dict(s) -> dict:
             "direction": s.direction.tolist(), "dwell_positions_mm": s.dwell_positions_mm.tolist()}
 
 
-def _finite_or_none(x):
-    return float(x) if np.isfinite(x) else None
 
 
 def case_summary(case) -> dict:

@@ -19,7 +19,7 @@ import manifold3d
 import numpy as np
 import trimesh
 
-from ..constants import LUMEN_BASE_OVERSHOOT_MM
+from ..constants import GUIDE_EXIT_OVERSHOOT_MM, LUMEN_BASE_OVERSHOOT_MM
 from ..geometry import densify_polyline, frozen, points_to_polyline_distance, rotation_between
 from ..geometry.meshes import lumen_manifold, to_manifold
 
@@ -164,10 +164,26 @@ def connector_marks(implant: trimesh.Trimesh, entry, axes_mm: list[np.ndarray], 
     return ConnectorMarks(tuple(order), frozen(np.array(placed)), True)
 
 
+def printed_axis(axis_mm: np.ndarray, exit_mm: np.ndarray | None) -> np.ndarray:
+    """The part of a channel's axis that is printed: all of it for an implant channel; for a guide (tandem,
+    needle: ``exit_mm`` set) up to its exit, extended ``GUIDE_EXIT_OVERSHOOT_MM`` beyond it so the boolean opens
+    the guide hole (the tissue part is not printed)."""
+    axis = np.asarray(axis_mm, dtype=float)
+    if exit_mm is None:
+        return axis
+    e = np.asarray(exit_mm, dtype=float)
+    k = int(np.argmin(np.linalg.norm(axis - e, axis=1)))
+    d = axis[-1] - e
+    d /= np.linalg.norm(d)
+    inside = axis[:k + 1] if np.linalg.norm(axis[k] - e) < 1e-9 else np.vstack([axis[:k + 1], e])
+    return np.vstack([inside, e + GUIDE_EXIT_OVERSHOOT_MM * d])
+
+
 def build_printable(implant: trimesh.Trimesh, axes_mm: list[np.ndarray], diameter_mm: float, *, entry=None,
                     wall_mm: float | None = None) -> Printable:
-    """Implant minus the lumen of every channel (axis ``(k, 3)`` mm, entry point first), and, given the entry
-    zone and wall, minus the connector dimples (:func:`connector_marks`); ready to write."""
+    """Implant minus the lumen of every channel (printed axis ``(k, 3)`` mm, entry point first: see
+    :func:`printed_axis`), and, given the entry zone and wall, minus the connector dimples
+    (:func:`connector_marks`); ready to write."""
     lumens = [lumen_manifold(a, diameter_mm, base_overshoot_mm=LUMEN_BASE_OVERSHOOT_MM) for a in axes_mm]
     body = to_manifold(implant)
     marks = None
@@ -228,7 +244,7 @@ def lumens_open(mesh: trimesh.Trimesh, axes_mm: list[np.ndarray]) -> list[bool]:
     return out
 
 
-def check_mesh_file(path: Path, *, expected_bodies: int, expected_volume_mm3: float | None = None,
+def check_mesh_file(path: Path, *, expected_bodies: int | tuple[int, int], expected_volume_mm3: float | None = None,
                     open_axes_mm: list[np.ndarray] | None = None, expected_what: str = "implant minus lumens") -> dict:
     """Reload a written mesh file and check it: closed (watertight), consistently wound, positive volume, the
     expected number of bodies (shells), the volume of the exact boolean (within ``VOLUME_REL_TOL``), and every
@@ -256,8 +272,9 @@ def check_mesh_file(path: Path, *, expected_bodies: int, expected_volume_mm3: fl
         problems.append("inconsistent winding")
     if rec["volume_mm3"] <= 0:
         problems.append(f"volume {rec['volume_mm3']:.3g} mm^3 is not positive")
-    if rec["bodies"] != expected_bodies:
-        problems.append(f"{rec['bodies']} bodies, expected {expected_bodies}")
+    lo, hi = (expected_bodies, expected_bodies) if isinstance(expected_bodies, int) else expected_bodies
+    if not lo <= rec["bodies"] <= hi:
+        problems.append(f"{rec['bodies']} bodies, expected {lo if lo == hi else f'{lo} to {hi}'}")
     if expected_volume_mm3 is not None:
         rec["expected_volume_mm3"] = float(expected_volume_mm3)
         rel = abs(rec["volume_mm3"] - expected_volume_mm3) / max(abs(expected_volume_mm3), 1e-9)
@@ -281,7 +298,8 @@ def check_written(p: Printable, directory: Path, names: list[str], axes_mm: list
     files = {}
     for name in names:
         if name == CHANNELS_STL:
-            files[name] = check_mesh_file(directory / name, expected_bodies=p.n_lumens,
+            # (lumens keep their separation inside the implant; their overshoots outside the base may merge)
+            files[name] = check_mesh_file(directory / name, expected_bodies=(1, p.n_lumens),
                                           expected_volume_mm3=p.lumens_volume_mm3, expected_what="union of the lumens")
         else:
             files[name] = check_mesh_file(directory / name, expected_bodies=1, expected_volume_mm3=p.volume_mm3,

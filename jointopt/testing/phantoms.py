@@ -51,6 +51,7 @@ __all__ = [
     "write_bent_canal_case",
     "write_void_case",
     "write_narrow_case",
+    "write_parametrial_case",
     "write_transformed_case",
 ]
 
@@ -393,6 +394,33 @@ def write_void_case(out_dir: str | pathlib.Path) -> pathlib.Path:
         entry_radius_mm=12,
         targets=[("side_tumor", side, 7.0)],
         oars=[("rectum", rectum, 4.5)],
+    )
+
+
+def write_parametrial_case(out_dir: str | pathlib.Path, *, gap_mm: float = 15.0) -> pathlib.Path:
+    """Write ``parametrial``: the coarse gyn1-shaped implant with a tumour beside it, ``gap_mm`` (15 mm) from its
+    +x wall at mid-height (a parametrial extension: 16 x 14 x 20 mm, so its far side lies about 30 mm from the
+    cavity), a bladder (+y) and a rectum (-y). Channels inside the implant cannot reach it; needles can.
+    Returns the YAML path."""
+    loft = _gyn1_loft()
+    implant = _gyn1_implant(loft, fine=False)
+    tumour = ellipsoid_mesh((8.0, 7.0, 10.0), (0.0, 0.0, 35.0), subdivisions=3)
+    tumour = _translate_to_gap(tumour, implant, (1.0, 0.0, 0.0), gap_mm)
+    bladder = ellipsoid_mesh((30.0, 18.0, 24.0), (0.0, 50.0, 45.0), subdivisions=3)
+    bladder = _translate_to_gap(bladder, implant, (0.0, 1.0, 0.0), 6.0)
+    rectum = _gyn1_rectum(_cosine_profile(_GYN1_BASE_SEMI[1], _GYN1_TOP_SEMI[1], _GYN1_WALL_MM), clearance_mm=5.0,
+                          fine=False)
+    rectum = _translate_to_gap(rectum, implant, (0.0, -1.0, 0.0), 5.0)
+    return _write_case(
+        out_dir,
+        "parametrial",
+        f"Test phantom: coarse gyn1-shaped implant with a parametrial tumour {gap_mm:g} mm beyond its +x wall "
+        "(beyond the reach of channels inside the implant), a bladder (+y) and a rectum (-y). Written by "
+        "jointopt.testing.phantoms.write_parametrial_case.",
+        implant=implant,
+        entry_radius_mm=12,
+        targets=[("parametrium", tumour, 7.0)],
+        oars=[("bladder", bladder, 6.0), ("rectum", rectum, 4.5)],
     )
 
 

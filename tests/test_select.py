@@ -1,4 +1,5 @@
-"""Joint selection (--method optimized): entry capacity, the MILP loop on a small case, verified output."""
+"""Joint selection (jointopt.select, --method optimized): entry capacity, column generation and the MILP loop on a
+small case, verified output."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,8 +7,9 @@ import pytest
 import trimesh
 
 from jointopt.case import load_case
-from jointopt.joint import entry_capacity
+from jointopt.select import entry_capacity
 from jointopt.pipeline import solve
+from jointopt.status import Status
 
 from conftest import box_mesh, write_case
 
@@ -42,11 +44,17 @@ def _with(case, **selection):
 @pytest.mark.slow
 def test_column_generation_keeps_the_seed_layout_and_only_adds(small_case, tmp_path):
     rrt, _ = solve(small_case, method="rrt", out_dir=None, dose=False)
-    plan, written = solve(small_case, method="optimized", out_dir=tmp_path / "cg")
+    n_seed = rrt["stats"]["reached"]
+    # a budget of one channel more than the seed's: the search must add exactly one channel and stop at BUDGET
+    # (the small case leaves part of the tumour uncovered, so the first priced candidate pays)
+    case = _with(small_case, max_channels=n_seed + 1)
+    plan, written = solve(case, method="optimized", out_dir=tmp_path / "cg")
     assert plan["verification"]["passed"], plan["verification"]["violations"]
     assert (tmp_path / "cg" / "plan.json").exists()
     sel = plan["selection"]
-    assert sel["strategy"] == "column_generation" and sel["seed_channels"] == rrt["stats"]["reached"]
+    assert sel["strategy"] == "column_generation" and sel["seed_channels"] == n_seed
+    assert sel["status"] == Status.BUDGET.value
+    assert len(sel["added_segments"]) == 1 and len(plan["channels"]) == n_seed + 1
     # every dwell position of the seed's plan is still there (refinement keeps the dwell segments' poses) ...
     seed_pos = np.vstack([c["dwell_positions_mm"] for c in rrt["channels"]])
     opt_pos = np.vstack([c["dwell_positions_mm"] for c in plan["channels"]])
@@ -57,13 +65,20 @@ def test_column_generation_keeps_the_seed_layout_and_only_adds(small_case, tmp_p
         for n, r in radii.items():
             ro = plan["coverage"][tname][n]  # None: fewer than n dwell positions
             assert r is None or (ro is not None and ro <= r + 1e-9)
-    # each accepted channel was worth at least min_gain on the selection points, and the log says why it stopped
-    for it in sel["iterations"]:
-        if it.get("accepted") is not None:
-            assert it["objective_after"] >= it["objective"] + small_case.spec.selection.min_gain_percent / 100 - 1e-12
-    assert sel["status"] in ("converged", "budget", "no_room", "no_candidates")
-    assert len(plan["channels"]) == sel["seed_channels"] + len(sel["added_segments"])
+    # the accepted channel was worth at least min_gain on the selection points
+    accepted = [it for it in sel["iterations"] if it.get("accepted") is not None]
+    assert len(accepted) == 1
+    for it in accepted:
+        assert it["objective_after"] >= it["objective"] + case.spec.selection.min_gain_percent / 100 - 1e-12
     assert plan["dose"]["optimizer"]["status"] == "feasible"
+
+
+@pytest.mark.slow
+def test_column_generation_stops_converged_when_nothing_pays(small_case):
+    # a minimum gain no channel can reach (more than the whole V100 range): nothing pays, CONVERGED
+    plan, _ = solve(_with(small_case, min_gain_percent=150.0), method="optimized", out_dir=None, dose=False)
+    sel = plan["selection"]
+    assert sel["status"] == Status.CONVERGED.value and sel["added_segments"] == []
 
 
 @pytest.mark.slow
@@ -71,7 +86,7 @@ def test_optimized_small_case_is_verified_and_logged(small_case, tmp_path):
     plan, written = solve(_with(small_case, strategy="milp"), method="optimized", out_dir=tmp_path / "opt")
     assert plan["verification"]["passed"], plan["verification"]["violations"]
     sel = plan["selection"]
-    assert sel["reachable"] <= sel["candidates"] and sel["iterations"]
+    assert sel["iterations"]
     it0 = sel["iterations"][0]
     for key in ("status", "objective", "bound", "gap", "selected", "reached", "no_good_cuts"):
         assert key in it0
@@ -80,7 +95,7 @@ def test_optimized_small_case_is_verified_and_logged(small_case, tmp_path):
         if "reached" in it:
             assert it["reached"] + len(it["no_good_cuts"]) == len(it["selected"])
     assert plan["stats"]["reached"] >= 1
-    assert plan["dose"]["optimizer"]["status"] in ("feasible", "optimal", "optimal_inaccurate", "time_limit")
+    assert plan["dose"]["optimizer"]["status"] == "feasible"  # the case's dose stage: the LP sequence
     assert all(c["dwell_times_s"] is not None for c in plan["channels"])
 
 

@@ -1,4 +1,5 @@
-"""The dose stage on a small case: schema of plan["dose"], dwell times, LP backends agree, metrics recompute."""
+"""The dose stage (jointopt.dose.stage, jointopt.dose.points) on a small case: schema of plan["dose"], dwell times,
+LP backends agree, metrics recompute."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,7 +10,8 @@ from jointopt.geometry import dwell_positions_on_segment
 from jointopt.case import load_case
 from jointopt.dose import dose_gy
 from jointopt.dose.dvh import oar_metrics, target_metrics
-from jointopt.dosimetry import dose_points, plan_dose
+from jointopt.dose.points import dose_points, subsample
+from jointopt.dose.stage import plan_dose
 from jointopt.geometry import frozen
 from jointopt.channels.rrt import make_channel
 from jointopt.geometry import perpendicular as _perp
@@ -49,7 +51,8 @@ def test_dose_dict_has_the_documented_keys(small):
     for key in ("D2cc", "D1cc", "D0.1cc", "d2cc_limit_gy", "within_limit"):
         assert key in o
     assert {"solver", "status", "objective"} <= set(d["optimizer"])
-    assert d["optimizer"]["status"] == "optimal"
+    assert d["optimizer"]["status"] == "optimal" and type(d["optimizer"]["status"]) is str  # plan.json text
+    assert "warnings" not in d["optimizer"]  # listed only when the solver warned
     assert len(times) == 1 and len(times[0]) == len(chans[0].dwell_positions_mm)
     assert np.all(times[0] >= 0) and np.isclose(times[0].sum(), d["total_dwell_time_s"])
 
@@ -108,3 +111,19 @@ def test_no_dwells_is_a_status(small):
     case, _ = small
     d, times = plan_dose(case, [])
     assert times is None and d["optimizer"]["status"] == "infeasible"
+
+
+def test_subsample_keeps_volume_and_is_deterministic(small):
+    case, _ = small
+    dp = dose_points(case)
+    a, ia = subsample(dp, 20, np.random.default_rng(3))
+    b, ib = subsample(dp, 20, np.random.default_rng(3))
+    for k, (p, v) in enumerate(zip(dp.points_mm, dp.voxel_cm3)):
+        assert len(a.points_mm[k]) == min(20, len(p))
+        assert a.voxel_cm3[k] * len(a.points_mm[k]) == pytest.approx(v * len(p))
+        np.testing.assert_array_equal(a.points_mm[k], b.points_mm[k])
+        np.testing.assert_array_equal(a.points_mm[k], p[ia[k]])
+        assert np.all(np.diff(ia[k]) > 0)  # grid order kept
+    full, _ = subsample(dp, 10**9, np.random.default_rng(0))
+    for p, q in zip(dp.points_mm, full.points_mm):
+        np.testing.assert_array_equal(p, q)

@@ -1,7 +1,7 @@
 """A sequence of LPs for the IPIP dose-volume model, and LP pricing of new dwell columns.
 
-The dose-volume model (:func:`jointopt.selection.optimize_dwell_times_dv`) maximizes V100 subject to hard
-D2cc limits and an optional V150 cap. Its indicator MILP is hard for HiGHS once the V150 cap binds (measured
+The dose-volume model (:func:`jointopt.dose.optimize.dose_volume.optimize_dwell_times_dv`) maximizes V100 subject to
+hard D2cc limits and an optional V150 cap. Its indicator MILP is hard for HiGHS once the V150 cap binds (measured
 on gyn1, 9 channels, 3000 points per structure: 64 % gap after 60 s, top-tumour V100 56 % with the cap at
 60 % not even reached). This module finds a good feasible point with a few LPs instead, which the MILP then
 takes as its start (so the MILP can only improve on it):
@@ -26,7 +26,9 @@ The final LP's duals price a column that is not in the model (a dwell position o
 reduced cost says how much the surrogate would gain per second of dwell time there. The joint planner uses it
 to pick which channel to add next (column generation over channels).
 
-All dose rates are Gy/s at the dose points; the points carry volumes (cm^3), as in :mod:`jointopt.selection`.
+All dose rates are Gy/s at the dose points; the points carry volumes (cm^3), as in
+:mod:`jointopt.dose.optimize.problem`. Statuses: FEASIBLE / INFEASIBLE (of the returned point, by :func:`evaluate`), or
+the ``status.LINPROG`` status of a first hard LP that failed (``failed``).
 """
 from __future__ import annotations
 
@@ -36,8 +38,13 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
-from .dose.dvh import dose_at_volume
-from .geometry import frozen
+from ...constants import (DOSE_VOLUME_EPSILON_TIME, DOSE_VOLUME_TARGET_WEIGHTING, DOSE_VOLUME_THRESHOLD_MARGIN,
+                          LP_SEQUENCE_ROUNDS, LP_SEQUENCE_SOFT_W_HOT, LP_SEQUENCE_SOFT_W_OAR, LP_SEQUENCE_SOFT_W_UNDER,
+                          V150_FACTOR)
+from ...geometry import frozen
+from ...status import LINPROG, Status, from_backend
+from ..dvh import dose_at_volume
+from .problem import largest_feasible_scale
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -53,11 +60,11 @@ class DVProblem:
     allowance_cm3: tuple[float, ...]
     max_dwell_time_s: float
     v150_max_fraction: float | None = None
-    v150_factor: float = 1.5
-    margin: float = 1e-6  # relative margin on every threshold, as the MILP's threshold_margin
+    v150_factor: float = V150_FACTOR
+    margin: float = DOSE_VOLUME_THRESHOLD_MARGIN  # relative margin on every threshold, as the MILP's threshold_margin
     #: how the LP surrogate weighs target points: "volume" (pooled V100) or "mean" (each target's V100 counts
-    #: equally, so a small target is not traded for a large one)
-    weighting: str = "mean"
+    #: equally, so a small target is not traded for a large one); the MILP uses the same default
+    weighting: str = DOSE_VOLUME_TARGET_WEIGHTING
 
     def point_weights(self, k: int) -> np.ndarray:
         vol = self.target_volumes_cm3[k]
@@ -72,9 +79,9 @@ class DVProblem:
         return 0
 
     @classmethod
-    def from_structures(cls, targets, oars, *, max_dwell_time_s, v150_max_fraction=None, v150_factor=1.5,
-                        margin=1e-6) -> "DVProblem":
-        """From :class:`jointopt.selection.Structure` lists."""
+    def from_structures(cls, targets, oars, *, max_dwell_time_s, v150_max_fraction=None, v150_factor=V150_FACTOR,
+                        margin=DOSE_VOLUME_THRESHOLD_MARGIN) -> "DVProblem":
+        """From :class:`jointopt.dose.optimize.problem.DoseStructure` lists."""
         return cls(tuple(np.asarray(s.dose_rate_gy_per_s, float) for s in targets),
                    tuple(np.asarray(s.point_volumes_cm3, float) for s in targets),
                    tuple(float(s.prescription_gy) for s in targets),
@@ -101,7 +108,9 @@ class DVLPResult:
     rounds: int
     #: duals of the last hard LP (<= 0, scipy's sign), per stacked row group, for pricing
     duals: dict
-    status: str  # "optimal", or the LP's failure
+    status: Status  # FEASIBLE / INFEASIBLE (the returned point), or the failed first LP's status
+    failed: bool = False  # the first hard LP failed: the dwell times are the start (or zeros), not a solution
+    message: str = ""
 
 
 def _hot_release(dose, vol, threshold, cap_cm3, *, strict: bool = False):
@@ -149,19 +158,24 @@ def _d90(dose_gy: np.ndarray, vol: np.ndarray) -> float:
     return dose_at_volume(dose_gy, vol, percent=90.0) if len(vol) else np.inf
 
 
-def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = 6, epsilon_time: float = 1e-5,
-                         polish: float = 0.0, start: np.ndarray | None = None) -> DVLPResult:
+def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = LP_SEQUENCE_ROUNDS,
+                         epsilon_time: float = DOSE_VOLUME_EPSILON_TIME, polish: float = 0.0,
+                         start: np.ndarray | None = None,
+                         soft_weights: tuple[float, float, float] = (LP_SEQUENCE_SOFT_W_UNDER, LP_SEQUENCE_SOFT_W_HOT,
+                                                                     LP_SEQUENCE_SOFT_W_OAR)) -> DVLPResult:
     """Feasible dwell times for the dose-volume model by the LP sequence described in the module docstring.
 
     Once a round has a feasible point, every later LP keeps that point's covered target points covered and each
     target's D90 at least as high (the points at or above it stay at or above it), so no round lowers any
     target's V100 or D90 while the objective climbs. ``start`` (dwell times, e.g. a plan on a subset of these
     dwell positions with zeros elsewhere) makes the sequence begin from that plan instead of the soft LP when it
-    is feasible: the result then never has a lower V100 or D90 on any target than ``start``."""
+    is feasible: the result then never has a lower V100 or D90 on any target than ``start``. ``soft_weights``:
+    (underdose, hot, OAR) weights of the soft start LP. ``polish`` 0 = off (the dose stage passes
+    ``dose.lp_polish``)."""
     n = problem.n_dwells
     T = problem.max_dwell_time_s
     if n == 0:
-        return DVLPResult(frozen(np.zeros(0)), 0.0, np.zeros(len(problem.target_rates)), True, 0, {}, "optimal")
+        return DVLPResult(frozen(np.zeros(0)), 0.0, np.zeros(len(problem.target_rates)), True, 0, {}, Status.FEASIBLE)
     best_t = np.zeros(n)
     best = evaluate(problem, best_t)
     from_start = False
@@ -170,24 +184,24 @@ def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = 6, epsilon_time: f
         v0 = evaluate(problem, s0)
         if v0[2]:
             best_t, best, from_start = s0, v0, True
-    t_ref = best_t if from_start else _soft_lp(problem, epsilon_time)
+    t_ref = best_t if from_start else _soft_lp(problem, epsilon_time, soft_weights)
     t_ref = t_ref if t_ref is not None else np.zeros(n)
     duals: dict = {}
-    status = "optimal"
+    failure: Status | None = None
     floors = _floors(problem, best_t) if from_start else None
     hard_cover = _covered(problem, best_t) if from_start else [np.zeros(len(v), bool) for v in problem.target_volumes_cm3]
     done = 0
     for r in range(rounds):
         out = _hard_lp(problem, t_ref, hard_cover, epsilon_time, floors=floors)
         done = r + 1
-        if out is None:
-            status = "lp_failed" if r == 0 and not from_start else status
+        if isinstance(out, Status):
+            failure = out if r == 0 and not from_start else failure
             break
         t, duals_r = out
         t = np.clip(t, 0.0, T)
         val = evaluate(problem, t)
         if not val[2]:  # numerical slack broke a threshold: scale back until it holds
-            t = _scale_feasible(problem, t)
+            t = largest_feasible_scale(lambda a: evaluate(problem, a * t)[2], iterations=50) * t
             val = evaluate(problem, t)
         improved = val[2] and val[0] > best[0] + 1e-9 and _keeps(problem, t, val, best, floors)
         if improved or not duals:
@@ -201,12 +215,16 @@ def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = 6, epsilon_time: f
             hard_cover, floors = _covered(problem, best_t), _floors(problem, best_t)
     if polish > 0 and best[0] > 0:
         out = _hard_lp(problem, best_t, hard_cover, epsilon_time, escalate=polish, floors=floors)
-        if out is not None:
+        if not isinstance(out, Status):
             t = np.clip(out[0], 0.0, T)
             val = evaluate(problem, t)
             if val[2] and val[0] >= best[0] - 1e-12 and _keeps(problem, t, val, best, floors):
                 best_t, best = t, val
-    return DVLPResult(frozen(best_t), float(best[0]), frozen(best[1]), bool(best[2]), done, duals, status)
+    if failure is not None:
+        return DVLPResult(frozen(best_t), float(best[0]), frozen(best[1]), bool(best[2]), done, duals, failure, True,
+                          f"the first hard LP failed ({failure.value}): no dose-volume solution")
+    return DVLPResult(frozen(best_t), float(best[0]), frozen(best[1]), bool(best[2]), done, duals,
+                      Status.FEASIBLE if best[2] else Status.INFEASIBLE)
 
 
 def _covered(problem: DVProblem, t: np.ndarray) -> list[np.ndarray]:
@@ -235,16 +253,9 @@ def _keeps(problem: DVProblem, t, val, best, floors) -> bool:
     return bool(np.all(d90_gy(problem, t) >= np.array([f for _, f in floors]) * (1 - 1e-6)))  # LP tolerance
 
 
-def _scale_feasible(problem: DVProblem, t: np.ndarray) -> np.ndarray:
-    lo, hi = 0.0, 1.0
-    for _ in range(50):
-        mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if evaluate(problem, mid * t)[2] else (lo, mid)
-    return lo * t
-
-
-def _soft_lp(problem: DVProblem, epsilon_time: float):
-    """Penalties: underdose (volume-weighted, per target volume), 1.5 p excess, OAR excess (x5)."""
+def _soft_lp(problem: DVProblem, epsilon_time: float, weights: tuple[float, float, float]):
+    """Penalties: underdose (volume-weighted, per target volume), 1.5 p excess, OAR excess; ``weights`` (under,
+    hot, OAR), each per Gy relative to its threshold."""
     n = problem.n_dwells
     T = problem.max_dwell_time_s
     vt = sum(float(v.sum()) for v in problem.target_volumes_cm3)
@@ -262,7 +273,7 @@ def _soft_lp(problem: DVProblem, epsilon_time: float):
         m = A.shape[0]
         # under: thr - A t <= e ; hot / oar: A t - thr <= e
         sign = -1.0 if kind == "under" else 1.0
-        w = {"under": 1.0, "hot": 0.5, "oar": 5.0}[kind] * vol / thr
+        w = dict(zip(("under", "hot", "oar"), weights))[kind] * vol / thr
         rows.append((sign * A, nv, m, -sign * thr))
         cost.append(w)
         nv += m
@@ -279,7 +290,8 @@ def _soft_lp(problem: DVProblem, epsilon_time: float):
 
 def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: float, escalate: float = 0.0,
              floors=None):
-    """The hard LP around the released sets of ``t_ref``. Returns ``(t, duals)`` or None. ``escalate > 0``
+    """The hard LP around the released sets of ``t_ref``. Returns ``(t, duals)``, or the failed LP's
+    :class:`Status` (``status.LINPROG``; SOLVER_ERROR if linprog reports success without a point). ``escalate > 0``
     counts every target point's dose up to ``(1 + escalate) p`` (the polish: covered points stay covered and
     their dose rises, which lifts D90)."""
     n = problem.n_dwells
@@ -355,7 +367,7 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
         # the "keep" rows may have become infeasible through the released sets: drop them once
         if any(g[0] == "keep" for g in groups) and escalate == 0:
             return _hard_lp(problem, t_ref, [np.zeros_like(h) for h in hard_cover], epsilon_time)
-        return None
+        return from_backend(LINPROG, res.status) if res.status != 0 else Status.SOLVER_ERROR
     y = np.asarray(res.ineqlin.marginals)
     duals, pos = {}, 0
     for kind, k, idx in groups:

@@ -1,0 +1,20 @@
+"""Joint selection of channels and dose (``--method optimized``): :func:`plan_optimized` runs the case's
+``selection.strategy``, column generation (:mod:`.column_generation`, the default) or one MILP with no-good cuts
+(:mod:`.milp`)."""
+from __future__ import annotations
+
+from ..records import Layout
+from .column_generation import entry_capacity, plan_column_generation, precheck
+from .milp import plan_milp, select_segments
+
+
+def plan_optimized(case, env, candidates, *, seed: int, fixed=(), progress=None) -> tuple[Layout, dict]:
+    """Joint selection and channel planning (``selection.strategy``). ``fixed`` channels (guides: tandem,
+    needles) are placed first, as in :func:`jointopt.channels.layout.plan_layout`. Returns the layout (channels
+    refined by the pipeline afterwards) and a record of the run for plan.json (``selection``)."""
+    if case.spec.selection.strategy == "milp":
+        return plan_milp(case, env, candidates, seed=seed, fixed=fixed, progress=progress)
+    return plan_column_generation(case, env, candidates, seed=seed, fixed=fixed, progress=progress)
+
+
+__all__ = ["entry_capacity", "plan_column_generation", "plan_milp", "plan_optimized", "precheck", "select_segments"]

@@ -1,0 +1,292 @@
+"""Joint dose-and-channel optimization by column generation (``selection.strategy: column_generation``, the
+default of ``--method optimized``): channels are added to the seed's layout while the dose-volume model says they
+pay.
+
+1. The seed's layout: :func:`plan_layout` on the seed's segments, exactly as ``--method rrt`` (same seed, same
+   channels). Everything after this only adds, so no dwell position of the seed's plan is lost: the coverage
+   radii cannot get worse, and the seed's dwell times stay feasible for the same dose-volume model.
+2. Candidates: a superset of segments over the marked region in several layers
+   (:func:`generate_superset`, ``selection.layers``), each checked for reachability by a quick obstacle-free
+   arc-RRT (:func:`precheck`); the hopeless never enter.
+3. Column generation over channels: the dose-volume model (V100 maximized, hard D2cc, V150 cap, on
+   ``selection.max_points`` points per structure) is solved by the LP sequence
+   (:mod:`jointopt.dose.optimize.lp_sequence`); its duals price every candidate that still fits beside the
+   channels placed (reduced cost x T_max per dwell); the ``selection.price_top`` best are re-solved with their
+   columns added, and the best of them that lifts the objective by at least ``selection.min_gain_percent`` gets
+   an arc-RRT channel planned around the placed ones. A candidate whose channel is not found gets a no-good cut.
+   The search stops with a :class:`~jointopt.status.Status`: ``CONVERGED`` (nothing pays), ``BUDGET``
+   (``max_channels`` or the entry capacity used up), ``NO_ROOM`` (no candidate fits) or ``NO_CANDIDATES``.
+4. Refinement (pipeline): CasADi/IPOPT of the channels.
+
+The final dwell times come from the pipeline's dose stage, the same optimizer as every other method.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..candidates import generate_superset
+from ..channels import ChannelObstacles
+from ..channels.guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide
+from ..channels.layout import plan_layout
+from ..channels.needles import needle_candidates, tissue_violations
+from ..channels.problem import make_planner, plan_segment
+from ..channels.rrt import RRTOptions
+from ..constants import (OBSTACLE_SPACING_MM, PRECHECK_TIME_LIMIT_S, RNG_ADDED, RNG_PRECHECK, RNG_SELECTION_POINTS,
+                         RNG_SUPERSET)
+from ..dose.optimize.lp_sequence import DVProblem, reduced_costs, solve_dose_volume_lp
+from ..dose.points import dose_points, subsample
+from ..dose.stage import structures, v150_fraction
+from ..dose.tg43 import dose_rate_matrix
+from ..records import Layout
+from ..status import Status
+
+
+def entry_capacity(radius_mm: float, separation_mm: float) -> int:
+    """How many channel entry points fit in E at the required separation: points of a hexagonal lattice of
+    spacing ``separation_mm`` inside the disk (the densest packing; a lower bound on the true maximum)."""
+    n = int(np.ceil(radius_mm / separation_mm)) + 1
+    count = 0
+    for i in range(-2 * n, 2 * n + 1):
+        for j in range(-2 * n, 2 * n + 1):
+            x = separation_mm * (i + 0.5 * j)
+            y = separation_mm * (np.sqrt(3) / 2) * j
+            count += x * x + y * y <= radius_mm**2 + 1e-9
+    return int(count)
+
+
+def precheck(case, env, segments, *, seed: int) -> tuple[list, list[str]]:
+    """Keep the segments a quick obstacle-free arc-RRT can reach (either orientation, reversed when only the
+    other works). Returns ``(kept segments, log lines)``."""
+    sel = case.spec.selection
+    opts = RRTOptions(max_iterations=sel.precheck_iterations, time_limit_s=PRECHECK_TIME_LIMIT_S,
+                      entry_sample_probability=case.planner.entry_sample_probability,
+                      entry_connect_attempts=case.planner.entry_connect_attempts,
+                      check_spacing_mm=case.planner.check_spacing_mm)
+    planner = make_planner(case, env, ChannelObstacles(), opts)
+    kept = []
+    for s in segments:
+        res, planned = plan_segment(planner, s, np.random.default_rng([seed, RNG_PRECHECK, s.id]))
+        if res.status.solved:
+            kept.append(planned)
+    return kept, [f"pre-check: {len(kept)} of {len(segments)} candidate segments reachable from E"]
+
+
+def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), progress=None) -> tuple[Layout, dict]:
+    """Channels added to the seed's layout by column generation (module docstring). Returns the layout and a
+    record of the run for plan.json (``selection``)."""
+    sel = case.spec.selection
+    dspec = case.spec.dose
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    base = plan_layout(case, env, base_candidates.segments, seed=seed, method="optimized",
+                       reserve_segments=case.planner.reserve_segments, fixed=tuple(fixed))
+    timings["seed_layout"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    superset = generate_superset(case, env, base_candidates, max_candidates=sel.max_candidates, layers=sel.layers,
+                                 rng=np.random.default_rng([seed, RNG_SUPERSET]))
+    n_base = len(base_candidates.segments)
+    fresh = [s for s in superset if s.id >= n_base]  # the seed's own segments were tried in step 1
+    cands, log = precheck(case, env, fresh, seed=seed)
+    timings["superset_precheck"] = time.perf_counter() - t1
+    channels = list(base.channels)
+    cap = min(sel.max_channels, entry_capacity(case.entry.radius_mm, case.channel.separation_mm))
+    record: dict = {"strategy": "column_generation", "seed_channels": len(channels), "candidates": len(superset),
+                    "reachable": len(cands), "layers": sel.layers, "entry_capacity": cap, "iterations": [],
+                    "log": log, "timings_s": timings, "v150_max_percent": dspec.v150_max_percent,
+                    "dose_points_per_structure": sel.max_points}
+    t1 = time.perf_counter()
+    # the selection's subsample of every dose-point set (each point standing for more volume)
+    dp, _ = subsample(dose_points(case), sel.max_points, np.random.default_rng([seed, RNG_SELECTION_POINTS]))
+    pts = dp.points_mm
+    src, sk = case.dwell.source, case.dwell.air_kerma_strength_U
+    is_target = [k == "target" for k in dp.kinds]
+
+    def rates(P, D):
+        return [dose_rate_matrix(p, P, D, source=src, air_kerma_strength_U=sk) for p in pts]
+
+    def columns(chs):
+        if not chs:
+            return [np.zeros((len(p), 0)) for p in pts]
+        return rates(np.vstack([c.dwell_positions_mm for c in chs]), np.vstack([c.dwell_directions for c in chs]))
+
+    def split(cols):  # (target blocks, OAR blocks)
+        return [c for c, t in zip(cols, is_target) if t], [c for c, t in zip(cols, is_target) if not t]
+
+    def problem(cols):
+        st = structures(case, dp, cols)
+        return DVProblem.from_structures([s for s in st if s.kind == "target"], [s for s in st if s.kind == "oar"],
+                                              max_dwell_time_s=dspec.max_dwell_time_s,
+                                              v150_max_fraction=v150_fraction(dspec))
+
+    cur = columns(channels)
+    needles = needle_columns(case, env, fixed)
+    pool = [Column("segment", int(c.id), c.dwell_positions_mm,
+                   np.repeat(c.direction[None], len(c.dwell_positions_mm), 0), segment=c) for c in cands] + needles
+    record["needle_candidates"] = len(needles)
+    cand_cols = [rates(c.positions_mm, c.directions) for c in pool]
+    timings["dose_matrices"] = time.perf_counter() - t1
+    opts = RRTOptions.from_planner_spec(case.planner)
+    sep = case.channel.separation_mm
+    placed = ChannelObstacles(spacing_mm=OBSTACLE_SPACING_MM)
+    for c in channels:
+        placed.add_polyline(c.axis_mm)
+    used: set[int] = set()
+    results = list(base.plan_results)
+    added: list = []
+    placed_poses = [_pose_of(c) for c in channels if c.kind != "implant"]
+    n_implant = sum(c.kind == "implant" for c in channels)
+    n_needles = sum(c.kind == "needle" for c in channels)
+    max_needles = case.spec.interstitial.max_needles if case.spec.interstitial is not None else 0
+    status = Status.NO_CANDIDATES if not pool else Status.CONVERGED
+    t1 = time.perf_counter()
+    prob = problem(cur)
+    lp = solve_dose_volume_lp(prob, rounds=dspec.lp_rounds)
+    record["objective_start"] = lp.objective
+    record["v100_start"] = [float(x) for x in lp.v100_fraction]
+    for it in range(sel.max_channels + max_needles):
+        room = {"segment": n_implant < sel.max_channels, "needle": n_needles < max_needles}
+        if len(channels) >= cap or not any(room.values()):
+            status = Status.BUDGET
+            break
+        fits = [i for i, c in enumerate(pool) if i not in used and room[c.kind] and c.fits(placed, placed_poses, case)]
+        entry = {"iteration": it, "objective": lp.objective, "v100": [float(x) for x in lp.v100_fraction],
+                 "fitting_candidates": len(fits)}
+        if not fits:
+            record["iterations"].append(entry)
+            status = Status.NO_ROOM if pool else status
+            break
+        # first-order gain of each fitting candidate: T_max x its dwells' negative reduced costs (one pricing call)
+        rc = reduced_costs(prob, lp, *split([np.hstack([cand_cols[i][k] for i in fits]) for k in range(len(pts))]))
+        ends = np.cumsum([len(pool[i].positions_mm) for i in fits])
+        priced = [(float(prob.max_dwell_time_s * np.maximum(0.0, -r).sum()), i)
+                  for r, i in zip(np.split(rc, ends[:-1]), fits)]
+        priced.sort(key=lambda g: (-g[0], pool[g[1]].id))
+        trials = []
+        for g, i in priced[: sel.price_top]:
+            if g <= 0:
+                break
+            p2 = prob.with_columns(*split(cand_cols[i]))
+            # the LP sequence from scratch and from the current plan (the candidate's dwells at zero), the better
+            # one: the second never loses, so a trial's gain is never negative
+            start = np.concatenate([np.asarray(lp.dwell_times_s), np.zeros(len(pool[i].positions_mm))])
+            r2 = max((solve_dose_volume_lp(p2, rounds=dspec.lp_rounds, start=s0) for s0 in (None, start)),
+                     key=lambda r: r.objective)
+            trials.append((r2.objective - lp.objective, i, p2, r2, g))
+        trials.sort(key=lambda x: (-x[0], pool[x[1]].id))
+        entry["priced"] = [{"candidate": pool[i].label, "priced_gain": g, "gain": gain}
+                           for gain, i, _, _, g in trials]
+        entry["no_good_cuts"] = []
+        accepted = None
+        for gain, i, p2, r2, _ in trials:
+            if gain < sel.min_gain_percent / 100.0:
+                break
+            res = pool[i].plan(case, env, placed, opts, seed, len(channels))
+            used.add(i)
+            if res.status.solved:
+                accepted = (i, p2, r2, res)
+                break
+            entry["no_good_cuts"].append(pool[i].label)
+        if accepted is None:
+            entry["accepted"] = None
+            record["iterations"].append(entry)
+            break
+        i, prob, lp, res = accepted
+        channels.append(res.channel)
+        placed.add_polyline(res.channel.axis_mm)
+        if pool[i].kind == "segment":
+            added.append(pool[i].segment)
+            results.append(res)
+            n_implant += 1
+        else:
+            placed_poses.append(pool[i].pose)
+            n_needles += 1
+            log.append(f"needle {pool[i].label}: exit {np.round(pool[i].pose.exit_mm, 1).tolist()} mm, "
+                       f"{pool[i].pose.length_mm:.1f} mm in tissue, lead {pool[i].lead_mm:g} mm ({res.reason})")
+        entry["accepted"] = pool[i].label
+        entry["objective_after"] = lp.objective
+        record["iterations"].append(entry)
+        if progress:
+            progress(it, entry)
+    timings["column_generation"] = time.perf_counter() - t1
+    record.update({"status": status.value, "objective": lp.objective, "v100": [float(x) for x in lp.v100_fraction],
+                   "added_segments": [int(s.id) for s in added], "added_needles": n_needles,
+                   "time_s": time.perf_counter() - t0})
+    layout = Layout("optimized", tuple(channels), base.unreached, tuple(base.segments) + tuple(added),
+                    tuple(results), notes=tuple(log))
+    return layout, record
+
+
+def _plan_added(case, env, placed, opts, segment, seed: int, channel_id: int):
+    """Arc-RRT for one added segment around the placed channels (the other orientation if needed)."""
+    planner = make_planner(case, env, placed.copy_with(None), opts)
+    res, _ = plan_segment(planner, segment, np.random.default_rng([seed, RNG_ADDED, segment.id]),
+                          channel_id=channel_id, try_reversed=case.planner.try_reversed)
+    return res
+
+
+@dataclass(frozen=True, slots=True)
+class Column:
+    """A candidate of column generation: an implant dwell segment or an interstitial needle, with its dwell
+    positions (k, 3) and source directions (k, 3), a test that it still fits beside the channels placed, and
+    how to plan its channel."""
+
+    kind: str  # "segment" | "needle"
+    id: int
+    positions_mm: np.ndarray
+    directions: np.ndarray
+    segment: object = None  # DwellSegment (kind "segment")
+    pose: GuidePose | None = None  # kind "needle"
+    lead_mm: float = 0.0
+
+    @property
+    def label(self):
+        return int(self.id) if self.kind == "segment" else f"n{self.id}"
+
+    def fits(self, placed: ChannelObstacles, poses, case) -> bool:
+        sep = case.channel.separation_mm
+        if self.kind == "segment":
+            c = self.segment
+            return placed.min_distance(np.linspace(c.start_mm, c.tip_mm, 24), upper_bound_mm=sep + 1).min() >= sep
+        lead = self.pose.exit_mm - np.linspace(0.0, self.lead_mm, 8)[:, None] * self.pose.direction
+        if placed.min_distance(lead, upper_bound_mm=sep + 1).min() < sep:
+            return False
+        return not tissue_violations(case, self.pose, others=tuple(poses))
+
+    def plan(self, case, env, placed, opts, seed: int, channel_id: int):
+        if self.kind == "segment":
+            return _plan_added(case, env, placed, opts, self.segment, seed, channel_id)
+        res, _ = plan_guide(case, env, placed.copy_with(None), self.pose, channel_id=channel_id, seed=seed)
+        return res
+
+
+def needle_columns(case, env, fixed) -> list[Column]:
+    """The case's needle candidates (``interstitial`` block) as columns: each with its lead (the shortest with
+    full wall clearance; a candidate without one is dropped) and its dwell positions from the tip back to the
+    start of the lead."""
+    spec = case.spec.interstitial
+    if spec is None or spec.max_needles == 0:
+        return []
+    tandem = next((_pose_of(c) for c in fixed if c.kind == "tandem"), None)
+    wall_req = env.checker(ChannelObstacles(), case.planner.check_spacing_mm).wall_requirement_mm
+    out = []
+    for k, pose in enumerate(needle_candidates(case, tandem=tandem)):
+        lead = lead_length_mm(env, pose, wall_req)
+        if lead is None:
+            continue
+        pos = guide_dwell_positions(pose, lead, case.dwell.step_mm)
+        if len(pos) == 0:
+            continue
+        out.append(Column("needle", k, pos, np.repeat(np.asarray(pose.direction)[None], len(pos), 0), pose=pose,
+                          lead_mm=lead))
+    return out
+
+
+def _pose_of(channel) -> GuidePose:
+    """A placed guide's pose, read back from its channel."""
+    e = np.asarray(channel.exit_mm, dtype=float)
+    tip = np.asarray(channel.axis_mm)[-1]
+    length = float(np.linalg.norm(tip - e))
+    return GuidePose(channel.kind, e, (tip - e) / length, length)
