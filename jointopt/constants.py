@@ -171,3 +171,6 @@ NEEDLE_CHECK_SPACING_MM = 0.1
 NEEDLE_EXITS_PER_TARGET = 24
 NEEDLE_DIRECTIONS_PER_EXIT = 5
 NEEDLE_TARGET_GRID_MM = 2.0
+#: column generation: a selection objective (mean V100 on the subsample) at or above this is saturated: the
+#: subsample is doubled (up to the full grid) until it is not, so candidates can be priced
+SELECTION_SATURATED = 0.999

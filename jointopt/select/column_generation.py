@@ -35,7 +35,7 @@ from ..channels.needles import needle_candidates, tissue_violations
 from ..channels.problem import make_planner, plan_segment
 from ..channels.rrt import RRTOptions
 from ..constants import (OBSTACLE_SPACING_MM, PRECHECK_TIME_LIMIT_S, RNG_ADDED, RNG_PRECHECK, RNG_SELECTION_POINTS,
-                         RNG_SUPERSET)
+                         RNG_SUPERSET, SELECTION_SATURATED)
 from ..dose.optimize.lp_sequence import DVProblem, reduced_costs, solve_dose_volume_lp
 from ..dose.points import dose_points, subsample
 from ..dose.stage import structures, v150_fraction
@@ -98,35 +98,28 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
                     "log": log, "timings_s": timings, "v150_max_percent": dspec.v150_max_percent,
                     "dose_points_per_structure": sel.max_points}
     t1 = time.perf_counter()
-    # the selection's subsample of every dose-point set (each point standing for more volume)
-    dp, _ = subsample(dose_points(case), sel.max_points, np.random.default_rng([seed, RNG_SELECTION_POINTS]))
-    pts = dp.points_mm
-    src, sk = case.dwell.source, case.dwell.air_kerma_strength_U
-    is_target = [k == "target" for k in dp.kinds]
-
-    def rates(P, D):
-        return [dose_rate_matrix(p, P, D, source=src, air_kerma_strength_U=sk) for p in pts]
-
-    def columns(chs):
-        if not chs:
-            return [np.zeros((len(p), 0)) for p in pts]
-        return rates(np.vstack([c.dwell_positions_mm for c in chs]), np.vstack([c.dwell_directions for c in chs]))
-
-    def split(cols):  # (target blocks, OAR blocks)
-        return [c for c, t in zip(cols, is_target) if t], [c for c, t in zip(cols, is_target) if not t]
-
-    def problem(cols):
-        st = structures(case, dp, cols)
-        return DVProblem.from_structures([s for s in st if s.kind == "target"], [s for s in st if s.kind == "oar"],
-                                              max_dwell_time_s=dspec.max_dwell_time_s,
-                                              v150_max_fraction=v150_fraction(dspec))
-
-    cur = columns(channels)
     needles = needle_columns(case, env, fixed)
     pool = [Column("segment", int(c.id), c.dwell_positions_mm,
                    np.repeat(c.direction[None], len(c.dwell_positions_mm), 0), segment=c) for c in cands] + needles
     record["needle_candidates"] = len(needles)
-    cand_cols = [rates(c.positions_mm, c.directions) for c in pool]
+    full = dose_points(case)
+    n_full = max((len(p) for p in full.points_mm), default=0)
+    n_points = sel.max_points
+    while True:
+        # the selection's subsample of every dose-point set (each point standing for more volume)
+        smp = _Sample(case, full, n_points, seed, channels, pool)
+        prob = smp.problem(smp.cur)
+        lp = solve_dose_volume_lp(prob, rounds=dspec.lp_rounds)
+        if lp.objective < SELECTION_SATURATED or n_points >= n_full:
+            break
+        # V100 = 100 % on the subsample while the full grid may not be covered: the LP fits the sampled points
+        # and leaves their neighbours short, and no candidate can be priced; refine the sample
+        log.append(f"selection: V100 {100 * lp.objective:.2f} % on {n_points} points per structure (saturated); "
+                   f"refined to {2 * n_points}")
+        n_points *= 2
+    record["dose_points_per_structure"] = n_points
+    pts, cur, cand_cols = smp.pts, smp.cur, smp.cand_cols
+    split, problem = smp.split, smp.problem
     timings["dose_matrices"] = time.perf_counter() - t1
     opts = RRTOptions.from_planner_spec(case.planner)
     sep = case.channel.separation_mm
@@ -142,8 +135,6 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
     max_needles = case.spec.interstitial.max_needles if case.spec.interstitial is not None else 0
     status = Status.NO_CANDIDATES if not pool else Status.CONVERGED
     t1 = time.perf_counter()
-    prob = problem(cur)
-    lp = solve_dose_volume_lp(prob, rounds=dspec.lp_rounds)
     record["objective_start"] = lp.objective
     record["v100_start"] = [float(x) for x in lp.v100_fraction]
     for it in range(sel.max_channels + max_needles):
@@ -290,3 +281,36 @@ def _pose_of(channel) -> GuidePose:
     tip = np.asarray(channel.axis_mm)[-1]
     length = float(np.linalg.norm(tip - e))
     return GuidePose(channel.kind, e, (tip - e) / length, length)
+
+
+class _Sample:
+    """The selection's dose model on a subsample of ``n_points`` points per structure: dose-rate columns of the
+    placed channels (``cur``) and of every candidate (``cand_cols``), and the dose-volume problem of a set of
+    columns."""
+
+    def __init__(self, case, full, n_points: int, seed: int, channels, pool):
+        self.case = case
+        self.dp, _ = subsample(full, n_points, np.random.default_rng([seed, RNG_SELECTION_POINTS]))
+        self.pts = self.dp.points_mm
+        self.is_target = [k == "target" for k in self.dp.kinds]
+        self.cur = self.columns(channels)
+        self.cand_cols = [self.rates(c.positions_mm, c.directions) for c in pool]
+
+    def rates(self, P, D):
+        src, sk = self.case.dwell.source, self.case.dwell.air_kerma_strength_U
+        return [dose_rate_matrix(p, P, D, source=src, air_kerma_strength_U=sk) for p in self.pts]
+
+    def columns(self, chs):
+        if not chs:
+            return [np.zeros((len(p), 0)) for p in self.pts]
+        return self.rates(np.vstack([c.dwell_positions_mm for c in chs]), np.vstack([c.dwell_directions for c in chs]))
+
+    def split(self, cols):  # (target blocks, OAR blocks)
+        return ([c for c, t in zip(cols, self.is_target) if t], [c for c, t in zip(cols, self.is_target) if not t])
+
+    def problem(self, cols):
+        dspec = self.case.spec.dose
+        st = structures(self.case, self.dp, cols)
+        return DVProblem.from_structures([s for s in st if s.kind == "target"], [s for s in st if s.kind == "oar"],
+                                         max_dwell_time_s=dspec.max_dwell_time_s,
+                                         v150_max_fraction=v150_fraction(dspec))

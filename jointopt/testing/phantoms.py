@@ -52,6 +52,7 @@ __all__ = [
     "write_void_case",
     "write_narrow_case",
     "write_parametrial_case",
+    "write_blocked_case",
     "write_transformed_case",
 ]
 
@@ -421,6 +422,30 @@ def write_parametrial_case(out_dir: str | pathlib.Path, *, gap_mm: float = 15.0)
         entry_radius_mm=12,
         targets=[("parametrium", tumour, 7.0)],
         oars=[("bladder", bladder, 6.0), ("rectum", rectum, 4.5)],
+    )
+
+
+def write_blocked_case(out_dir: str | pathlib.Path) -> pathlib.Path:
+    """Write ``blocked``: the ``parametrial`` anatomy with a ureter-like OAR (a 6 x 6 x 14 mm ellipsoid) halfway
+    between the implant's +x wall and the tumour, right on the straight way in: needles must pass it above or
+    below and keep their OAR margin, which binds. Returns the YAML path."""
+    base = write_parametrial_case(pathlib.Path(out_dir) / "_parametrial")
+    doc = yaml.safe_load(base.read_text())
+    implant = load_stl(base.parent / doc["implant"]["mesh"])
+    tumour = load_stl(base.parent / doc["targets"][0]["mesh"])
+    wall_x = float(implant.vertices[:, 0].max())
+    lo_x = float(tumour.vertices[:, 0].min())
+    ureter = ellipsoid_mesh((3.0, 3.0, 7.0), (0.5 * (wall_x + lo_x), 0.0, float(tumour.centroid[2])), subdivisions=2)
+    return _write_case(
+        out_dir,
+        "blocked",
+        "Test phantom: the parametrial anatomy with a ureter-like OAR between the implant and the tumour, on the "
+        "straight way in (the needles' OAR margin binds). Written by jointopt.testing.phantoms.write_blocked_case.",
+        implant=implant,
+        entry_radius_mm=12,
+        targets=[("parametrium", tumour, 7.0)],
+        oars=[(o["name"], load_stl(base.parent / o["mesh"]), o["d2cc_limit_gy"]) for o in doc["oars"]]
+        + [("ureter", ureter, 25.0)],  # 0.26 cm^3: smaller than 2 cm^3, its D2cc limit is nominal; its margin binds
     )
 
 

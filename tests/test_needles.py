@@ -1,0 +1,152 @@
+"""Interstitial needles: disease beyond the cavity reached by guides that leave the implant (issue: tandem and
+needles). The distant-tumour phantom: implant-only below 60 % V100, with needles >= 90 % within the D2cc limits;
+the blocked phantom: the needles' OAR margin binds; every needle rule is checked by verification."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import igl
+import numpy as np
+import pytest
+import yaml
+
+from jointopt.case import load_case
+from jointopt.channels.guides import GuidePose
+from jointopt.channels.needles import needle_candidates, tissue_violations
+from jointopt.evaluate import verify_channels
+from jointopt.pipeline import solve
+from jointopt.records import ChannelAxis
+from jointopt.testing import phantoms
+
+ICIS = {"max_needles": 6, "max_depth_mm": 40, "oar_margin_mm": 5, "separation_mm": 5, "max_exit_angle_deg": 45}
+
+
+def _plans(tmp, make):
+    path = make(tmp)
+    doc = yaml.safe_load(path.read_text())
+    implant_only, _ = solve(load_case(path), method="optimized", out_dir=tmp / "implant_only")
+    doc["interstitial"] = dict(ICIS)
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    case = load_case(path)
+    icis, out = solve(case, method="optimized", out_dir=tmp / "icis")
+    return case, implant_only, icis, out
+
+
+@pytest.fixture(scope="module")
+def parametrial(tmp_path_factory):
+    return _plans(tmp_path_factory.mktemp("parametrial"), phantoms.write_parametrial_case)
+
+
+@pytest.fixture(scope="module")
+def blocked(tmp_path_factory):
+    return _plans(tmp_path_factory.mktemp("blocked"), phantoms.write_blocked_case)
+
+
+def _needles(plan):
+    return [c for c in plan["channels"] if c["kind"] == "needle"]
+
+
+@pytest.mark.slow
+def test_needles_reach_the_distant_tumour(parametrial):
+    case, implant_only, icis, out = parametrial
+    v_in = implant_only["dose"]["targets"]["parametrium"]["V100"]
+    v_icis = icis["dose"]["targets"]["parametrium"]["V100"]
+    assert v_in < 60.0, v_in
+    assert v_icis >= 90.0, v_icis
+    assert _needles(icis) and not _needles(implant_only)
+    for o, m in icis["dose"]["oars"].items():
+        assert m["within_limit"], (o, m)
+    assert icis["status"] == "ok" and icis["verification"]["passed"], icis["verification"]["violations"]
+    assert icis["printable"]["passed"] and all(icis["printable"]["lumens_open"])
+    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "verify", str(out)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert icis["selection"]["needle_candidates"] > 0
+
+
+@pytest.mark.slow
+def test_every_needle_keeps_its_rules(parametrial):
+    case, _, icis, _ = parametrial
+    spec = case.spec.interstitial
+    for n in _needles(icis):
+        axis, e = np.asarray(n["axis_mm"]), np.asarray(n["exit_mm"])
+        tissue = axis[np.linalg.norm(axis - axis[0], axis=1) >= np.linalg.norm(e - axis[0]) - 1e-9]
+        assert np.linalg.norm(axis[-1] - e) <= spec.max_depth_mm + 1e-9
+        for o in case.oars:
+            d, *_ = igl.signed_distance(tissue, np.asarray(o.mesh.vertices_mm, float), np.asarray(o.mesh.faces, np.int64))
+            assert np.abs(d).min() >= spec.oar_margin_mm, o.name
+        # the dwell positions lie in the tissue part and the lead, on the needle's line
+        dw = np.asarray(n["dwell_positions_mm"])
+        d = (axis[-1] - e) / np.linalg.norm(axis[-1] - e)
+        assert (((dw - e) @ d) > -n["lead_mm"] - 1e-6).all() and ((dw - e) @ d > 0).sum() >= 3
+
+
+@pytest.mark.slow
+def test_the_oar_margin_binds_when_an_oar_blocks_the_way(blocked):
+    case, implant_only, icis, _ = blocked
+    assert icis["dose"]["targets"]["parametrium"]["V100"] >= 90.0
+    ureter = next(o for o in case.oars if o.name == "ureter")
+    V, F = np.asarray(ureter.mesh.vertices_mm, float), np.asarray(ureter.mesh.faces, np.int64)
+    closest = []
+    for n in _needles(icis):
+        axis, e = np.asarray(n["axis_mm"]), np.asarray(n["exit_mm"])
+        k = int(np.argmin(np.linalg.norm(axis - e, axis=1)))
+        d, *_ = igl.signed_distance(axis[k:], V, F)
+        closest.append(float(np.abs(d).min()))
+    assert closest and min(closest) >= case.spec.interstitial.oar_margin_mm
+    assert min(closest) < case.spec.interstitial.oar_margin_mm + 1.5, closest  # it binds: the way in is past it
+
+
+def test_candidates_keep_the_tissue_rules(tmp_path):
+    path = phantoms.write_blocked_case(tmp_path)
+    doc = yaml.safe_load(path.read_text())
+    doc["interstitial"] = dict(ICIS)
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    case = load_case(path)
+    cands = needle_candidates(case)
+    assert cands
+    assert all(not tissue_violations(case, c) for c in cands)
+    assert all(c.length_mm <= ICIS["max_depth_mm"] + 1e-9 for c in cands)
+    # a needle straight through the ureter breaks the margin: the rule can fail
+    ureter = next(o for o in case.oars if o.name == "ureter").mesh.to_trimesh()
+    tumour = case.targets[0].mesh.to_trimesh()
+    implant = case.implant.to_trimesh()
+    p = np.array([implant.bounds[1][0], 0.0, ureter.centroid[2]])
+    d = (tumour.centroid - p) / np.linalg.norm(tumour.centroid - p)
+    through = GuidePose("needle", p, d, 30.0)
+    assert any("ureter" in v for v in tissue_violations(case, through))
+    # two needles closer than separation_mm in tissue
+    a = cands[0]
+    b = GuidePose("needle", a.exit_mm + 1.0 * np.cross(a.direction, [0, 0, 1.0]), a.direction, a.length_mm)
+    assert any("in tissue" in v for v in tissue_violations(case, b, others=(a,)))
+
+
+@pytest.mark.slow
+def test_verification_catches_broken_needles(parametrial):
+    case, _, icis, _ = parametrial
+    n = _needles(icis)[0]
+    good = ChannelAxis(n["id"], np.asarray(n["axis_mm"]), np.asarray(n["dwell_positions_mm"]), kind="needle",
+                       exit_mm=np.asarray(n["exit_mm"]), lead_mm=n["lead_mm"])
+    assert verify_channels(case, [good])[0] == []
+    axis = np.asarray(n["axis_mm"]).copy()
+    e = np.asarray(n["exit_mm"])
+    d = (axis[-1] - e) / np.linalg.norm(axis[-1] - e)
+    long = np.vstack([axis, axis[-1] + np.arange(0.5, 20.1, 0.5)[:, None] * d])  # 20 mm deeper than allowed
+    viol, _ = verify_channels(case, [replace(good, axis_mm=long)])
+    assert any("max_depth_mm" in v for v in viol), viol
+    tight = case.spec.model_copy(update={"interstitial": case.spec.interstitial.model_copy(
+        update={"max_exit_angle_deg": 0.5})})
+    viol, _ = verify_channels(replace(case, spec=tight), [good])
+    assert any("exit angle" in v for v in viol), viol
+
+
+@pytest.mark.slow
+def test_plan_json_records_needles(parametrial):
+    _, _, icis, out = parametrial
+    on_disk = json.loads((out / "plan.json").read_text())
+    for n in _needles(on_disk):
+        assert set(("exit_mm", "lead_mm", "dwell_times_s")) <= set(n)
+        assert len(n["dwell_times_s"]) == len(n["dwell_positions_mm"])
+    assert on_disk["selection"]["added_needles"] == len(_needles(on_disk))
