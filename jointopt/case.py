@@ -361,6 +361,12 @@ class Case:
     def planner(self) -> PlannerSpec:
         return self.spec.planner
 
+    def without_guides(self) -> "Case":
+        """The same case without its tandem and needles (the implant's own channels only)."""
+        from dataclasses import replace
+
+        return replace(self, spec=self.spec.model_copy(update={"tandem": None, "interstitial": None}))
+
     def with_seed(self, seed: int) -> "Case":
         spec = self.spec.model_copy(update={"planner": self.spec.planner.model_copy(update={"seed": seed})})
         return Case(self.name, self.description, self.path, spec, self.implant, self.voids, self.entry,

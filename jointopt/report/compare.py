@@ -15,6 +15,8 @@ from ..pipeline import COVERAGE_GRID_MM, solve
 from .plots import plot_coverage, plot_dvh, plot_layout
 
 CURVE_NS = (1, 12)
+#: the column of a case with guides planned without them (``optimized`` inside the implant only)
+IMPLANT_ONLY = "optimized_implant_only"
 
 
 def run_compare(case, methods, out_root: Path, progress=None, *, force: bool = False) -> dict:
@@ -23,14 +25,18 @@ def run_compare(case, methods, out_root: Path, progress=None, *, force: bool = F
     destination is checked before the first solve, so a refusal costs no planning time).
     Returns ``{"plans", "table_md", "table_rows", "dir"}``."""
     out_root = Path(out_root)
-    plan_targets = {m: OutputTarget(out_root / case.name / m, "plan", case.name, m, force) for m in methods}
+    runs = {m: (case, m) for m in methods}
+    if "optimized" in methods and (case.spec.tandem is not None or case.spec.interstitial is not None):
+        # the same method without the tandem and needles, so the table shows what the guides buy
+        runs[IMPLANT_ONLY] = (case.without_guides(), "optimized")
+    plan_targets = {m: OutputTarget(out_root / case.name / m, "plan", case.name, runs[m][1], force) for m in runs}
     target = OutputTarget(out_root / case.name / "compare", "compare", case.name, "", force)
     for t in (*plan_targets.values(), target):
         check_target(t)
     plans = {}
-    for m in methods:
+    for m, (c, method) in runs.items():
         t0 = time.perf_counter()
-        plan, _ = solve(case, method=m, out_dir=plan_targets[m].path, force=force)
+        plan, _ = solve(c, method=method, out_dir=plan_targets[m].path, force=force)
         plan["_wall_s"] = time.perf_counter() - t0
         plans[m] = plan
         if progress:

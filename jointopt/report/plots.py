@@ -21,6 +21,10 @@ def _add_mesh(ax, vertices, faces, color, alpha, max_faces=4000):
     ax.add_collection3d(coll)
 
 
+#: the guides drawn in their own colours (the tandem, the needles); the implant's channels cycle through _COLORS
+_GUIDE_COLORS = {"tandem": "#8c564b", "needle": "#e377c2", "applicator": "#17becf"}
+
+
 def plot_layout(case, channels: list[dict], path: Path, *, title: str = "", segments: list[dict] | None = None,
                 views=((20, -60), (20, 30))) -> Path:
     """Implant (translucent), tumours (red), OARs (grey), channel axes and dwell positions; two views."""
@@ -39,8 +43,10 @@ def plot_layout(case, channels: list[dict], path: Path, *, title: str = "", segm
             _add_mesh(ax, v.vertices_mm, v.faces, "#7f7f7f", 0.4)
         for i, c in enumerate(channels):
             a = np.asarray(c["axis_mm"])
-            col = _COLORS[i % len(_COLORS)]
-            ax.plot(a[:, 0], a[:, 1], a[:, 2], color=col, lw=1.6)
+            kind = c.get("kind", "implant")
+            col = _GUIDE_COLORS.get(kind, _COLORS[i % len(_COLORS)])
+            ax.plot(a[:, 0], a[:, 1], a[:, 2], color=col, lw=2.4 if kind in _GUIDE_COLORS else 1.6,
+                    label=kind if kind in _GUIDE_COLORS else None)
             d = np.asarray(c["dwell_positions_mm"]).reshape(-1, 3)
             if len(d):
                 ax.scatter(d[:, 0], d[:, 1], d[:, 2], color=col, s=10, depthshade=False)
@@ -63,6 +69,10 @@ def plot_layout(case, channels: list[dict], path: Path, *, title: str = "", segm
         ax.set_zlim(c[2] - r, c[2] + r)
         ax.set_box_aspect((1, 1, 1))
         ax.view_init(elev=elev, azim=azim)
+        if k == 0 and any(c.get("kind", "implant") in _GUIDE_COLORS for c in channels):
+            handles, labels = ax.get_legend_handles_labels()
+            seen = dict(zip(labels, handles))
+            ax.legend(seen.values(), seen.keys(), loc="upper left", fontsize=8)
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
         ax.set_zlabel("z (mm)")
