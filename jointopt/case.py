@@ -255,6 +255,7 @@ class TandemSpec(_Block):
     length_mm: PosFloat = 40.0  # beyond the os
     os_mm: Vec3 | None = None  # on the implant surface; default: where the cavity axis leaves the distal end
     direction: Vec3 | None = None  # unit vector into the uterus; default: the cavity axis (inward entry normal)
+    diameter_mm: PosFloat | None = None  # the tube's; at most channel.diameter_mm (the guide is printed at that)
 
 
 class InterstitialSpec(_Block):
@@ -266,6 +267,7 @@ class InterstitialSpec(_Block):
     oar_margin_mm: NonNegFloat = 5.0  # least distance from a needle's axis (in tissue) to any OAR surface
     separation_mm: PosFloat = 5.0  # least distance between two needles (and a needle and the tandem) in tissue
     max_exit_angle_deg: Annotated[float, Field(ge=0, lt=90)] = 45.0  # to the outward surface normal at the exit
+    diameter_mm: PosFloat | None = None  # the needle's (a 6F plastic needle is 2 mm); at most channel.diameter_mm
 
 
 class CaseSpec(_Block):
@@ -466,6 +468,11 @@ def _build(spec: CaseSpec, path: Path) -> Case:
     entry = EntryZone(frozen(center), frozen(normal), float(spec.entry.radius_mm))
     if spec.tandem is not None:
         _check_tandem(spec.tandem, tm, entry, label)
+    for block in ("tandem", "interstitial"):
+        g = getattr(spec, block)
+        if g is not None and g.diameter_mm is not None and g.diameter_mm > ch.diameter_mm:
+            raise CaseError(f"{label}: {block}.diameter_mm: expected at most channel.diameter_mm = {ch.diameter_mm:g} "
+                            f"(guides are printed and checked at the channel diameter), got {g.diameter_mm:g}")
     return Case(spec.name, spec.description, path.resolve(), spec, implant, voids, entry, targets, oars,
                 notes, tuple(o_.record for o_ in overlaps), tuple(cleaning))
 

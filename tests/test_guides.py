@@ -52,6 +52,7 @@ def test_default_pose_is_the_cavity_axis_exit(tmp_path):
     ({"length_mm": 30, "os_mm": [0, 0, 30]}, "tandem.os_mm: expected a point on the implant surface"),
     ({"length_mm": -5}, "tandem.length_mm"),
     ({"length_mm": 30, "diameter": 3}, "tandem.diameter: unknown key"),
+    ({"length_mm": 30, "diameter_mm": 3}, "tandem.diameter_mm: expected at most channel.diameter_mm"),
 ])
 def test_bad_tandem_is_one_line_exit_2(tmp_path, tandem, msg):
     path = _with_tandem(tmp_path, tandem)
