@@ -25,7 +25,7 @@ from typing import Annotated, Literal, Optional
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .case import _first_error, load_case
+from .case import first_error, load_case
 from .report.plan_json import PLAN_SCHEMA
 from .status import CaseError
 
@@ -190,7 +190,7 @@ def read_plan(path: Path) -> tuple[PlanSpec, dict]:
     try:
         spec = PlanSpec.model_validate(raw)
     except ValidationError as exc:
-        raise CaseError(f"{label}: {_first_error(exc)}") from None
+        raise CaseError(f"{label}: {first_error(exc)}") from None
     return spec, raw
 
 

@@ -22,7 +22,6 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
-import trimesh
 
 from ..constants import TIP_TO_FIRST_DWELL_MM, TOL
 from ..geometry import frozen, normalize, perpendicular, segment_segment_distance

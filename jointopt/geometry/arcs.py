@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .vectors import any_perpendicular, normalize
+from .vectors import any_perpendicular
 
 _KAPPA_SERIES = 1e-6  # below this curvature (1/mm) the series forms are used
 

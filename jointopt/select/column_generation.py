@@ -118,11 +118,9 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
                    f"refined to {2 * n_points}")
         n_points *= 2
     record["dose_points_per_structure"] = n_points
-    pts, cur, cand_cols = smp.pts, smp.cur, smp.cand_cols
-    split, problem = smp.split, smp.problem
+    pts, cand_cols, split = smp.pts, smp.cand_cols, smp.split
     timings["dose_matrices"] = time.perf_counter() - t1
     opts = RRTOptions.from_planner_spec(case.planner)
-    sep = case.channel.separation_mm
     placed = ChannelObstacles(spacing_mm=OBSTACLE_SPACING_MM)
     for c in channels:
         placed.add_polyline(c.axis_mm)
