@@ -191,7 +191,9 @@ def _guide_rules(case, c, dense: np.ndarray, s: np.ndarray):
         out.append(f"tissue length {length:.3f} mm, the case says {expected:g} mm")
     from .channels.needles import exit_angle_deg, tissue_violations
 
-    pose = _pose(c.kind, exit_mm, direction, length)
+    from .channels.guides import GuidePose
+
+    pose = GuidePose(c.kind, exit_mm, direction, float(length))
     out += tissue_violations(case, pose, spec=case.spec.interstitial) if c.kind == "needle" or case.oars else []
     if c.kind == "needle":
         spec = case.spec.interstitial
@@ -203,12 +205,6 @@ def _guide_rules(case, c, dense: np.ndarray, s: np.ndarray):
     return out, walled, inside
 
 
-def _pose(kind, exit_mm, direction, length_mm):
-    from .channels.guides import GuidePose
-
-    return GuidePose(kind, exit_mm, direction, float(length_mm))
-
-
 def _guide_length_mm(case, kind: str) -> float | None:
     if kind == "tandem":
         return None if case.spec.tandem is None else float(case.spec.tandem.length_mm)
@@ -217,16 +213,14 @@ def _guide_length_mm(case, kind: str) -> float | None:
 
 def guide_separation_violations(case, channels) -> list[str]:
     """Needles keep ``interstitial.separation_mm`` in tissue from each other and from the tandem."""
+    from .channels.guides import pose_of
     from .channels.needles import _tissue_distance
 
     guides = []
     for c in channels:
         if getattr(c, "kind", "implant") == "implant" or getattr(c, "exit_mm", None) is None:
             continue
-        axis = np.asarray(c.axis_mm, dtype=float)
-        e = np.asarray(c.exit_mm, dtype=float)
-        length = float(np.linalg.norm(axis[-1] - e))
-        guides.append((int(c.id), c.kind, _pose(c.kind, e, _unit(axis[-1] - e), length)))
+        guides.append((int(c.id), c.kind, pose_of(c)))
     out = []
     spec = case.spec.interstitial
     for i in range(len(guides)):

@@ -12,8 +12,6 @@ import pytest
 
 from jointopt.dose.optimize import DoseProblem, optimize
 from jointopt.dose.optimize.dose_volume import SelectionOptions, SelectionResult, optimize_dwell_times_dv
-from jointopt.dose.optimize.penalty_lp import optimize_dwell_times
-from jointopt.dose.optimize.problem import DoseStructure
 from jointopt.select.milp import select_segments
 from jointopt.status import Status
 from jointopt.testing.dose_problems import O, T, phantom_case
@@ -291,18 +289,7 @@ def test_the_milp_and_the_lp_sequence_weigh_targets_alike():
 @pytest.mark.skipif(not os.environ.get("JOINTOPT_BENCH"), reason="set JOINTOPT_BENCH=1")
 def test_benchmark_realistic_sizes():  # pragma: no cover - opt-in timing run
     """JOINTOPT_BENCH=1 pytest -s tests/test_select_milp.py -k benchmark  (prints timings)"""
-    runs = [(15000, 5000, 100, 5, "HIGHS"), (4000, 1000, 60, 5, "HIGHS"),
-            (4000, 1000, 60, 5, "CLARABEL")]
-    if os.environ.get("JOINTOPT_BENCH") == "milp":
-        runs = []
-    for m_t, m_o, n_seg, per, solver in runs:
-        tgt, oar, _, pairs = phantom_case(m_t, m_o, n_seg, per)
-        t0 = time.perf_counter()
-        r = optimize_dwell_times([tgt, oar], modulation_pairs=pairs, solver=solver)
-        dt = time.perf_counter() - t0
-        print(f"\nLP {m_t}+{m_o} points x {n_seg * per} dwells {solver}: {dt:.1f} s "
-              f"{r.status} objective {r.objective:.4f}")
-        assert r.status == "optimal"
+    # (the LP timings of the same problems: tests/test_dose_optimize.py -k benchmark)
     tgt, oar, segs, _ = phantom_case(2000, 1500, 60, 5)
     limits = os.environ.get("JOINTOPT_BENCH_LIMITS", "30,60")
     for limit in (float(x) for x in limits.split(",")):

@@ -42,6 +42,14 @@ class GuidePose:
     length_mm: float
 
 
+def pose_of(channel) -> GuidePose:
+    """A planned guide's pose, read back from its channel (``exit_mm`` set; the axis ends at the tissue tip)."""
+    e = np.asarray(channel.exit_mm, dtype=float)
+    tip = np.asarray(channel.axis_mm, dtype=float)[-1]
+    length = float(np.linalg.norm(tip - e))
+    return GuidePose(channel.kind, e, (tip - e) / length, length)
+
+
 def tandem_pose(case) -> GuidePose | None:
     """The case's tandem (``tandem:`` block) as a pose, or None without one. Defaults: the os where the cavity
     axis (the inward entry normal from the entry centre) leaves the implant's distal end; the direction that
@@ -106,7 +114,7 @@ def plan_guide(case, env: Environment, obstacles: ChannelObstacles, pose: GuideP
     if straight is not None:
         pieces = [ArcPiece(frozen(straight), frozen(d), frozen(perpendicular(d)), 0.0,
                            float(np.linalg.norm(tip - straight)))]
-        ch = make_channel(channel_id, guide_seg, pieces, _spacing(), origin="guide")
+        ch = make_channel(channel_id, guide_seg, pieces, TOL.axis_spacing_mm, origin="guide")
         return PlanResult(Status.EXACT_SOLUTION, _as_guide(ch, pose, lead), "straight from E", 0, 0.0, 1), lead
     proxy = DwellSegment(-1, frozen(lead_start - GUIDE_PROXY_MM * d), frozen(lead_start), frozen(d),
                          frozen(np.zeros((0, 3))))
@@ -119,13 +127,9 @@ def plan_guide(case, env: Environment, obstacles: ChannelObstacles, pose: GuideP
     run = ArcPiece(frozen(proxy.start_mm), frozen(d), frozen(perpendicular(d)), 0.0,
                    float(np.linalg.norm(tip - proxy.start_mm)))
     seg = DwellSegment(-1, frozen(proxy.start_mm), frozen(tip), frozen(d), dwells)
-    ch = make_channel(channel_id, seg, [*arcs, run], _spacing(), origin="guide")
+    ch = make_channel(channel_id, seg, [*arcs, run], TOL.axis_spacing_mm, origin="guide")
     return (PlanResult(res.status, _as_guide(ch, pose, lead), res.reason, res.iterations, res.time_s, res.tree_size),
             lead)
-
-
-def _spacing() -> float:
-    return TOL.axis_spacing_mm
 
 
 def _straight_from_entry(case, checker, pose: GuidePose, lead_start: np.ndarray) -> np.ndarray | None:

@@ -20,7 +20,7 @@ import numpy as np
 import trimesh
 
 from ..constants import GUIDE_EXIT_OVERSHOOT_MM, LUMEN_BASE_OVERSHOOT_MM
-from ..geometry import densify_polyline, frozen, points_to_polyline_distance, rotation_between
+from ..geometry import densify_polyline, frozen, perpendicular, points_to_polyline_distance, rotation_between
 from ..geometry.meshes import lumen_manifold, to_manifold
 
 #: edges and slivers thinner than this are collapsed before float32 snapping (mm; 1 um)
@@ -122,6 +122,8 @@ def connector_marks(implant: trimesh.Trimesh, entry, axes_mm: list[np.ndarray], 
     V = np.asarray(implant.vertices, dtype=np.float64)
     F = np.asarray(implant.faces, dtype=np.int64)
     ring = np.array([[np.cos(t), np.sin(t)] for t in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
+    e1 = perpendicular(inward)
+    e2 = np.cross(inward, e1)
 
     def fits(q: np.ndarray, placed: list[np.ndarray]) -> bool:
         for d in dense:
@@ -130,9 +132,6 @@ def connector_marks(implant: trimesh.Trimesh, entry, axes_mm: list[np.ndarray], 
         if any(np.linalg.norm(q - p) < 2 * rm + MARK_GAP_MM - 1e-6 for p in placed):
             return False
         # surrounded by material: a ring around the dimple, just inside the base, lies inside the implant
-        e1 = np.cross(inward, [1.0, 0, 0] if abs(inward[0]) < 0.9 else [0, 1.0, 0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(inward, e1)
         probe = q + (rm + wall_mm) * (ring[:, :1] * e1 + ring[:, 1:] * e2) + 0.3 * inward
         probe = np.vstack([probe, q + (rm + 0.3) * inward])
         return bool(np.all(np.asarray(igl.fast_winding_number(V, F, probe)) > 0.5))

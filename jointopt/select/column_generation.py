@@ -29,7 +29,7 @@ import numpy as np
 
 from ..candidates import generate_superset
 from ..channels import ChannelObstacles
-from ..channels.guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide
+from ..channels.guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide, pose_of
 from ..channels.layout import plan_layout
 from ..channels.needles import needle_candidates, tissue_violations
 from ..channels.problem import make_planner, plan_segment
@@ -127,7 +127,7 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
     used: set[int] = set()
     results = list(base.plan_results)
     added: list = []
-    placed_poses = [_pose_of(c) for c in channels if c.kind != "implant"]
+    placed_poses = [pose_of(c) for c in channels if c.kind != "implant"]
     n_implant = sum(c.kind == "implant" for c in channels)
     n_needles = sum(c.kind == "needle" for c in channels)
     max_needles = case.spec.interstitial.max_needles if case.spec.interstitial is not None else 0
@@ -258,7 +258,7 @@ def needle_columns(case, env, fixed) -> list[Column]:
     spec = case.spec.interstitial
     if spec is None or spec.max_needles == 0:
         return []
-    tandem = next((_pose_of(c) for c in fixed if c.kind == "tandem"), None)
+    tandem = next((pose_of(c) for c in fixed if c.kind == "tandem"), None)
     wall_req = env.checker(ChannelObstacles(), case.planner.check_spacing_mm).wall_requirement_mm
     out = []
     for k, pose in enumerate(needle_candidates(case, tandem=tandem)):
@@ -271,14 +271,6 @@ def needle_columns(case, env, fixed) -> list[Column]:
         out.append(Column("needle", k, pos, np.repeat(np.asarray(pose.direction)[None], len(pos), 0), pose=pose,
                           lead_mm=lead))
     return out
-
-
-def _pose_of(channel) -> GuidePose:
-    """A placed guide's pose, read back from its channel."""
-    e = np.asarray(channel.exit_mm, dtype=float)
-    tip = np.asarray(channel.axis_mm)[-1]
-    length = float(np.linalg.norm(tip - e))
-    return GuidePose(channel.kind, e, (tip - e) / length, length)
 
 
 class _Sample:
