@@ -82,6 +82,21 @@ class DwellSpec(_Block):
     step_mm: PosFloat = 5.0
     source: str = "GammaMedPlus-HDR"
     air_kerma_strength_U: PosFloat = 40700.0
+    # when the source had that strength (ISO 8601, e.g. "2026-12-01T09:00:00"): the RT Plan's source strength
+    # reference date/time; the dose is computed with air_kerma_strength_U as given (no decay)
+    air_kerma_reference_datetime: str | None = None
+
+    @field_validator("air_kerma_reference_datetime")
+    @classmethod
+    def _when(cls, v: str | None) -> str | None:
+        if v is not None:
+            from datetime import datetime
+
+            try:
+                datetime.fromisoformat(v)
+            except ValueError:
+                raise ValueError("expected an ISO 8601 date and time such as 2026-12-01T09:00:00") from None
+        return v
 
 
 class PlannerSpec(_Block):
@@ -151,6 +166,7 @@ class DoseSpec(_Block):
     lp_rounds: Annotated[int, Field(gt=0)] = LP_SEQUENCE_ROUNDS  # rounds of the LP sequence
     lp_polish: NonNegFloat = 0.5  # final LP counts target dose up to (1 + this) x prescription (lifts D90); 0 = off
     time_limit_s: PosFloat = DOSE_TIME_LIMIT_S
+    export_grid_mm: PosFloat = 2.0  # RT Dose grid spacing (jointopt export-dicom / solve --dicom)
 
     @field_validator("optimizer")
     @classmethod
@@ -269,6 +285,42 @@ class InterstitialSpec(_Block):
     diameter_mm: PosFloat | None = None  # the needle's (a 6F plastic needle is 2 mm); at most channel.diameter_mm
 
 
+class DicomSpec(_Block):
+    """Where a case came from when ``jointopt import-dicom`` wrote it: what the export needs so that its RT Plan,
+    RT Structure Set and RT Dose belong to the patient's own study and overlay the CT (docs/case-format.md)."""
+
+    source: str = ""  # the structure set file imported (informative)
+    patient: dict[str, str] = {}  # DICOM keyword -> value: PatientName, PatientID, IssuerOfPatientID, PatientBirthDate, PatientSex
+    study: dict[str, str] = {}  # StudyInstanceUID, StudyDate, StudyTime, StudyID, StudyDescription, AccessionNumber, ReferringPhysicianName
+    frame_of_reference_uid: str
+    structure_set_sop_instance_uid: str
+    referenced_series_uid: str | None = None  # the image series the contours were drawn on
+    roi_numbers: dict[str, int] = {}  # case structure name (targets, oars, "implant") -> ROI number in the source
+    roi_names: dict[str, str] = {}  # case structure name -> ROI name in the source
+
+    @field_validator("patient", "study")
+    @classmethod
+    def _keywords(cls, v: dict[str, str], info) -> dict[str, str]:
+        from .dicom.common import PATIENT_ATTRIBUTES, STUDY_ATTRIBUTES, valid_value
+
+        allowed = PATIENT_ATTRIBUTES if info.field_name == "patient" else STUDY_ATTRIBUTES
+        for k, val in v.items():
+            if k not in allowed:
+                raise ValueError(f"unknown attribute {k!r}; expected one of {', '.join(allowed)}")
+            if not valid_value(k, allowed[k], val):
+                raise ValueError(f"{k}: {val!r} is not a valid DICOM {allowed[k]} value")
+        return v
+
+    @field_validator("frame_of_reference_uid", "structure_set_sop_instance_uid", "referenced_series_uid")
+    @classmethod
+    def _uid(cls, v: str | None) -> str | None:
+        from .dicom.common import valid_value
+
+        if v is not None and (not v or not valid_value("", "UI", v)):
+            raise ValueError(f"expected a DICOM UID (digits and dots, at most 64 characters), got {v!r}")
+        return v
+
+
 class CaseSpec(_Block):
     name: str
     description: str = ""
@@ -286,6 +338,7 @@ class CaseSpec(_Block):
     refine: RefineSpec = RefineSpec()
     tandem: TandemSpec | None = None
     interstitial: InterstitialSpec | None = None
+    dicom: DicomSpec | None = None
 
     @field_validator("name")
     @classmethod
