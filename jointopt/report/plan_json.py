@@ -98,3 +98,15 @@ def write_plan_json(plan: dict, directory) -> None:
     from pathlib import Path
 
     (Path(directory) / "plan.json").write_text(json.dumps(plan, indent=1, allow_nan=False))
+
+
+def channel_numbers(plan: dict) -> dict[int, int]:
+    """Channel id -> its number on the implant (1, 2, ...): the connector order engraved on the entry face
+    (``printable.connector_marks.connector_order_channel_ids``) when the plan has one, else the order of
+    ``plan["channels"]``. The dwell table, the RT Plan's channel numbers and the report all use this."""
+    ids = [int(c["id"]) for c in plan["channels"]]
+    marks = (plan.get("printable") or {}).get("connector_marks") or {}
+    order = [int(i) for i in marks.get("connector_order_channel_ids") or []]
+    if sorted(order) != sorted(ids):
+        order = ids
+    return {cid: k + 1 for k, cid in enumerate(order)}
