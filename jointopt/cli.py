@@ -63,9 +63,12 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
           out: Optional[Path] = typer.Option(None, help="output directory (default out/<case>/<method>)"),
           seed: Optional[int] = typer.Option(None, help="override planner.seed"),
           dose: bool = typer.Option(True, help="optimize dwell times and evaluate TG-43 dose"),
+          dicom: bool = typer.Option(False, "--dicom", help="also write rtplan.dcm, rtstruct.dcm and rtdose.dcm "
+                                                           "(needs dose; a failed plan is not exported)"),
           force: bool = typer.Option(False, "--force", help="replace jointopt's own files in --out even when other "
                                                            "files are there (those are never touched)")):
-    """Plan channels for a case and write plan.json, implant.stl, implant.3mf, channels.stl and summary.md.
+    """Plan channels for a case and write plan.json, implant.stl, implant.3mf, channels.stl, summary.md,
+    dwells.csv and report.html (and the DICOM RT files with --dicom).
 
     Exit code 3 when the plan is written but failed (reasons in plan.json and summary.md)."""
     from .report.outdir import OutputTarget, check_target
@@ -73,6 +76,8 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
 
     if method not in METHODS:
         _fail(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
+    if dicom and not dose:
+        _fail("--dicom: the DICOM export needs the dwell times; drop --no-dose")
     case = _load(case_file, seed)
     out_dir = out if out is not None else Path("out") / case.name / method
     try:
@@ -92,7 +97,8 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
                 bar.update(task, advance=1, description=f"segment {k + 1}/{n}: {res.status.value}")
 
         try:
-            plan, written = run(case, method=method, out_dir=out_dir, dose=dose, progress=progress, force=force)
+            plan, written = run(case, method=method, out_dir=out_dir, dose=dose, progress=progress, force=force,
+                                dicom=dicom)
         except CaseError as exc:
             _fail(str(exc))
     _print_plan(plan)
@@ -222,6 +228,129 @@ def verify(plan_file: Path = typer.Argument(..., help="plan.json, or an output d
                   highlight=False, soft_wrap=True)
     for line in report.checked:
         console.print(f"  checked: {line}", markup=False, highlight=False, soft_wrap=True)
+
+
+def _vector(text: str | None, option: str) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3 or not all(abs(x) < float("inf") for x in v):
+        _fail(f"{option}: expected three comma-separated numbers X,Y,Z, got {text!r}")
+    return v
+
+
+def _roi_dose(items: list[str], option: str) -> list[tuple[str, float]]:
+    out = []
+    for item in items:
+        name, sep, gy = item.rpartition(":")
+        try:
+            value = float(gy)
+        except ValueError:
+            value = float("nan")
+        if not sep or not name or not value > 0 or value == float("inf"):
+            _fail(f"{option}: expected ROI:GY with a positive dose in Gy, got {item!r}")
+        out.append((name, value))
+    return out
+
+
+@app.command("import-dicom")
+def import_dicom(rs_file: Path = typer.Argument(..., help="RT Structure Set (RS*.dcm)"),
+                 out: Path = typer.Option(..., "--out", help="directory for case.yaml, the meshes and import.json"),
+                 target: list[str] = typer.Option([], "--target", help="ROI:GY, prescription per fraction (repeatable)"),
+                 oar: list[str] = typer.Option([], "--oar", help="ROI:GY, D2cc limit per fraction (repeatable)"),
+                 implant: Optional[str] = typer.Option(None, "--implant", help="closed ROI of the implant (a mould or cavity)"),
+                 implant_mesh: Optional[Path] = typer.Option(None, "--implant-mesh",
+                                                             help="STL of the implant in patient coordinates"),
+                 tandem: Optional[str] = typer.Option(None, "--tandem", help="applicator line ROI of a tandem"),
+                 ct: Optional[Path] = typer.Option(None, "--ct", help="directory of the CT series (optional)"),
+                 entry_center: Optional[str] = typer.Option(None, "--entry-center", help="X,Y,Z mm (patient)"),
+                 entry_normal: Optional[str] = typer.Option(None, "--entry-normal", help="X,Y,Z outward unit normal"),
+                 entry_radius: Optional[float] = typer.Option(None, "--entry-radius", help="mm"),
+                 name: Optional[str] = typer.Option(None, "--name", help="case name (default from the structure set)"),
+                 force: bool = typer.Option(False, "--force", help="replace jointopt's own files in --out")):
+    """Turn a DICOM RT Structure Set into a case: case.yaml, one closed mesh per structure (patient
+    coordinates) and import.json (volumes against the contour stacks, the entry zone chosen, notes)."""
+    from .report.outdir import OutputTarget, check_target, staged_output
+
+    targets = _roi_dose(target, "--target")
+    oars = _roi_dose(oar, "--oar")
+    if not targets:
+        _fail("--target: expected at least one ROI:GY")
+    if (implant is None) == (implant_mesh is None):
+        _fail("--implant/--implant-mesh: expected exactly one of them")
+    given = [entry_center is not None, entry_normal is not None, entry_radius is not None]
+    if any(given) and not all(given):
+        _fail("--entry-center/--entry-normal/--entry-radius: expected all three or none")
+    if entry_radius is not None and not entry_radius > 0:
+        _fail(f"--entry-radius: expected a positive number of mm, got {entry_radius:g}")
+    if name is not None and (not name or any(c in name for c in "/\\ \t\n")):
+        _fail(f"--name: expected a non-empty name without spaces or slashes, got {name!r}")
+    center, normal = _vector(entry_center, "--entry-center"), _vector(entry_normal, "--entry-normal")
+    try:
+        from .dicom.import_case import import_structure_set
+
+        label = name or out.name
+        target_dir = OutputTarget(out, "case", label, "import-dicom", force)
+        check_target(target_dir)
+        with staged_output(target_dir) as stage:
+            res = import_structure_set(rs_file, Path(stage), targets=targets, oars=oars, implant_roi=implant,
+                                       implant_mesh=implant_mesh, tandem_roi=tandem, ct_dir=ct,
+                                       entry_center_mm=center, entry_normal=normal, entry_radius_mm=entry_radius,
+                                       case_name=name)
+    except CaseError as exc:
+        _fail(str(exc))
+    for n in res.notes:
+        console.print(n, markup=False, soft_wrap=True)
+    console.print(f"wrote {out / 'case.yaml'} (case {res.case_name})", markup=False)
+
+
+@app.command("export-dicom")
+def export_dicom_cmd(plan_file: Path = typer.Argument(..., help="plan.json, or an output directory holding one"),
+                     out: Path = typer.Option(..., "--out", help="directory for rtplan.dcm, rtstruct.dcm, rtdose.dcm"),
+                     case_file: Optional[Path] = typer.Option(None, "--case", help="case YAML (default: the plan's)"),
+                     force: bool = typer.Option(False, "--force", help="replace jointopt's own files in --out")):
+    """Export a written, verified plan as DICOM RT Plan (brachy), RT Structure Set and RT Dose.
+
+    The plan is re-verified first (as ``jointopt verify``); a plan with a violation (exit 1) or a failed plan
+    (exit 2) is not exported. The files are read back and compared with the plan before they are committed."""
+    import json
+
+    from .case import load_case
+    from .report.outdir import OutputTarget, check_target, staged_output
+    from .verify_plan import verify_plan_file
+
+    try:
+        report = verify_plan_file(plan_file, case_file)
+        if report.violations:
+            for v in report.violations:
+                console.print(f"VIOLATION {v}", markup=False, highlight=False, soft_wrap=True)
+            err_console.print(f"error: {report.plan_path}: the plan violates {len(report.violations)} rule(s); "
+                              "not exported", markup=False, soft_wrap=True)
+            raise typer.Exit(1)
+        plan = json.loads(report.plan_path.read_text())
+        if plan.get("status") != "ok":
+            _fail(f"{report.plan_path}: status is {plan.get('status')!r} ({'; '.join(plan.get('failures', []))}); "
+                  "a failed plan is not exported")
+        case = load_case(report.case_path)
+        from .report.dicom import export_dicom
+        from .report.dicom.check import check_exported
+
+        target = OutputTarget(out, "dicom", case.name, plan["method"], force)
+        check_target(target)
+        with staged_output(target) as stage:
+            record = export_dicom(plan, case, Path(stage))
+            problems = check_exported(plan, Path(stage), record, case)
+            if problems:
+                raise CaseError(f"exported files differ from the plan: {problems[0]}"
+                                + (f" (and {len(problems) - 1} more)" if len(problems) > 1 else ""))
+    except CaseError as exc:
+        _fail(str(exc))
+    for n in record.get("notes", []):
+        console.print(n, markup=False, soft_wrap=True)
+    console.print(f"wrote {', '.join(record['files'])} to {out} (read back and checked against the plan)", markup=False)
 
 
 def main() -> None:  # console script entry point

@@ -22,6 +22,8 @@ from .evaluate import COVERAGE_NS, coverage_radii, verify_channels
 from .geometry.meshes import grid_points_in_mesh
 from .report.plan_json import plan_record, write_plan_json
 from .report.summary import summary_markdown
+from .report.dwell_table import dwell_table_markdown, write_dwell_csv
+from .report.html import report_html
 from .report.outdir import OutputTarget, check_target, staged_output
 from .report.printable import (CHANNELS_STL, IMPLANT_3MF, IMPLANT_STL, build_printable, check_written, print_orientation,
                                printed_axis, write_printable)
@@ -39,6 +41,10 @@ PRINTED = ("linear", "rrt", "optimized")
 #: GRID_ERROR_WARN_SPACINGS it is reported in the notes
 GRID_ERROR_MAX_SPACINGS = 1.0
 GRID_ERROR_WARN_SPACINGS = 0.5
+
+#: files every written plan directory gets besides plan.json, summary.md and the printable files
+DWELLS_CSV = "dwells.csv"
+REPORT_HTML = "report.html"
 
 #: target grid for the coverage metric (mm)
 COVERAGE_GRID_MM = 1.0
@@ -62,13 +68,17 @@ class _Timer:
 
 def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None, dose: bool = True,
           progress: Callable[[str, int, int, object], None] | None = None,
-          force: bool = False) -> tuple[dict, Path | None]:
+          force: bool = False, dicom: bool = False) -> tuple[dict, Path | None]:
     """Plan one case with one method; returns ``(plan dict, output directory or None)``.
 
     ``out_dir`` is written by :func:`jointopt.outdir.staged_output` (refused before any work if it holds files
     jointopt did not write; ``force`` replaces only jointopt's own files there). The printable implant is
     always written (to a temporary directory without ``out_dir``) and checked as written. ``plan["status"]``
     is ``"ok"`` or ``"failed"`` with ``plan["failures"]`` (one line each).
+
+    With ``out_dir`` the plan's directory also gets summary.md, dwells.csv (the dwell table) and report.html;
+    ``dicom=True`` adds rtplan.dcm, rtstruct.dcm and rtdose.dcm (read back and checked against the plan; a
+    failed plan or one without dwell times is not exported, and ``plan["dicom"]`` says why).
 
     ``dose=False`` skips the dose stage (dwell times stay null), for geometry-only runs. ``progress(kind, k, n,
     obj)`` is called with ``("stage", 0, 0, name)`` when a stage starts, and for ``rrt`` with ``("start", 0,
@@ -153,12 +163,45 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
         if env.field.error_mm > warn and plan["status"] == "ok":
             plan["notes"].append(f"clearance grid error {env.field.error_mm:.2f} mm is large (over {warn:.2f} mm); "
                                  f"channels keep that much extra clearance")
-        plan["timings_s"] = dict(timer.timings)
         if target is not None:
-            (stage / "summary.md").write_text(summary_markdown(plan))
+            if dicom:
+                with timer.stage("dicom"):
+                    plan["dicom"] = _export_dicom(plan, case, stage)
+            with timer.stage("report"):
+                write_dwell_csv(plan, stage / DWELLS_CSV)
+                plan["artifacts"]["dwell_table"] = DWELLS_CSV
+                plan["artifacts"]["report"] = REPORT_HTML
+                plan["timings_s"] = dict(timer.timings)
+                (stage / REPORT_HTML).write_text(report_html(plan, case), encoding="utf-8")
+            plan["timings_s"] = dict(timer.timings)
+            (stage / "summary.md").write_text(summary_markdown(plan) + "\n" + dwell_table_markdown(plan))
             write_plan_json(plan, stage)
             written = target.path
+        else:
+            plan["timings_s"] = dict(timer.timings)
     return plan, written
+
+
+def _export_dicom(plan: dict, case: Case, stage: Path) -> dict:
+    """RT Plan, RT Structure Set and RT Dose of a finished plan into ``stage``, read back and checked; a plan
+    that cannot be exported gets a record saying why (the plan itself is still written)."""
+    from .report.dicom import export_dicom
+    from .report.dicom.check import check_exported
+    from .status import CaseError
+
+    if plan["status"] != "ok":
+        return {"exported": False, "reason": "the plan failed; a failed plan is not exported"}
+    if not any(c.get("dwell_times_s") for c in plan["channels"]):
+        return {"exported": False, "reason": "the plan has no dwell times (the dose stage did not run or failed)"}
+    try:
+        record = export_dicom(plan, case, stage)
+    except CaseError as exc:
+        return {"exported": False, "reason": str(exc)}
+    problems = check_exported(plan, stage, record, case)
+    if problems:
+        plan["status"] = "failed"
+        plan["failures"].append("DICOM files as written differ from the plan: " + "; ".join(problems[:3]))
+    return {"exported": not problems, **record, "checked_as_written": problems or "read back: equal to the plan"}
 
 
 def _refine(case: Case, env, layout):
