@@ -1,0 +1,535 @@
+"""``jointopt import-dicom``: a DICOM RT Structure Set -> a case directory (case.yaml, one binary STL per
+structure, import.json), everything in the structure set's patient coordinates (no hidden transform).
+
+Steps: read the structure set (:mod:`.rtstruct_read`); one closed mesh per ROI from its CLOSED_PLANAR contours
+(:mod:`.contour_mesh`; plane normal from the CT's ImageOrientationPatient when ``ct_dir`` is given); the entry
+zone (given, or the flat face on the side away from the targets; a staircase base from contours oblique to it
+is trimmed flat first); the tandem from a line ROI; thin overlaps of tissue with the implant clipped as loading
+does (:func:`jointopt.contours._contours`); the case written and loaded back with :func:`jointopt.case.load_case`."""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import pydicom
+import trimesh
+import yaml
+
+from ..contours import _contours
+from ..geometry import frozen
+from ..geometry.meshes import from_manifold, to_manifold
+from ..records import MeshData, Structure
+from ..status import CaseError
+from .common import PATIENT_ATTRIBUTES, STUDY_ATTRIBUTES, sanitize
+from .contour_mesh import StackMesh, contours_to_mesh
+from .rtstruct_read import CLOSED_PLANAR, Roi, StructureSet, read_structure_set
+
+#: the default entry disc's radius: the largest that fits in the face, less this margin, at most ENTRY_MAX_RADIUS_MM
+ENTRY_MARGIN_MM = 1.0
+ENTRY_MAX_RADIUS_MM = 12.0
+#: faces of the implant's hull whose normals lie within this angle form one flat side (coplanar "facet")
+FACET_ANGLE_DEG = 3.0
+#: only sides within this angle of the direction away from the targets are entry candidates
+ENTRY_CONE_DEG = 60.0
+#: a base whose normal differs from the contour planes' by more than this is a staircase (trimmed flat)
+STAIRCASE_ANGLE_DEG = 1.0
+#: the cut lies this much deeper than the staircase's steps (mm)
+TRIM_EXTRA_MM = 0.05
+#: the implant after trimming must keep its contour-stack volume within this
+TRIM_MAX_PERCENT = 5.0
+#: an imported mesh must reproduce its contour stack within this
+VOLUME_TOLERANCE_PERCENT = 3.0
+
+
+@dataclass(frozen=True)
+class StructureRecord:
+    """What was done to one structure (written to import.json)."""
+    name: str  # in the case
+    role: str  # target | oar | implant
+    roi_name: str
+    roi_number: int | None
+    file: str
+    contours: int
+    planes: int
+    slab_thickness_min_mm: float | None
+    slab_thickness_median_mm: float | None
+    slab_thickness_max_mm: float | None
+    contour_stack_volume_mm3: float | None
+    mesh_volume_mm3: float  # as built from the contours (before trimming / clipping)
+    volume_error_percent: float | None
+    bodies: int
+    seconds: float
+    written_volume_mm3: float  # after base trimming (implant) or clipping (tissue)
+    plane_normal: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    case_path: Path
+    case_name: str
+    structures: tuple[StructureRecord, ...]
+    entry_center_mm: tuple[float, float, float]
+    entry_normal: tuple[float, float, float]
+    entry_radius_mm: float
+    entry_how: str  # "given" | "default: ..."
+    base_trim_removed_mm3: float
+    base_trim_removed_percent: float
+    tandem: dict | None
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["case_path"] = str(self.case_path)
+        return d
+
+
+def safe_name(name: str, taken: set[str], fallback: str) -> str:
+    """``name`` made a safe, unique case structure name (letters, digits, ``_.-``)."""
+    s = re.sub(r"[^A-Za-z0-9_.-]+", "_", name.strip()).strip("_.") or fallback
+    out, k = s, 2
+    while out.casefold() in taken:
+        out, k = f"{s}_{k}", k + 1
+    taken.add(out.casefold())
+    return out
+
+
+def _unit(v, what: str) -> np.ndarray:
+    v = np.asarray(v, dtype=float).reshape(3)
+    n = float(np.linalg.norm(v))
+    if not n > 0:
+        raise CaseError(f"{what}: expected a non-zero vector, got {v.tolist()}")
+    return v / n
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# CT series (optional)
+# ---------------------------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CtSeries:
+    series_uid: str
+    frame_of_reference_uid: str
+    normal: np.ndarray
+    slice_thickness_mm: float | None
+    images: int
+
+
+def read_ct_series(ct_dir: Path, ss: StructureSet) -> CtSeries:
+    ct_dir = Path(ct_dir)
+    files = [ct_dir] if ct_dir.is_file() else sorted(p for p in ct_dir.iterdir() if p.is_file()) if ct_dir.is_dir() \
+        else None
+    if files is None:
+        raise CaseError(f"--ct: {ct_dir}: no such directory")
+    series: dict[str, list[pydicom.Dataset]] = {}
+    for p in files:
+        try:
+            d = pydicom.dcmread(str(p), stop_before_pixels=True)
+        except Exception:  # not a DICOM file: skip (a directory may hold other files)
+            continue
+        if "ImageOrientationPatient" in d and "SeriesInstanceUID" in d:
+            series.setdefault(str(d.SeriesInstanceUID), []).append(d)
+    if not series:
+        raise CaseError(f"--ct: {ct_dir}: no DICOM image with ImageOrientationPatient found")
+    if len(series) > 1:
+        if ss.referenced_series_uid in series:
+            series = {ss.referenced_series_uid: series[ss.referenced_series_uid]}
+        else:
+            raise CaseError(f"--ct: {ct_dir}: {len(series)} image series and none is the one the structure set "
+                            f"references ({ss.referenced_series_uid}); give a directory with one series")
+    uid, images = next(iter(series.items()))
+    frames = {str(d.get("FrameOfReferenceUID", "")) for d in images}
+    if len(frames) != 1:
+        raise CaseError(f"--ct: FrameOfReferenceUID: series {uid} has {len(frames)} frames of reference")
+    iop = np.asarray([float(x) for x in images[0].ImageOrientationPatient], dtype=float)
+    normal = _unit(np.cross(iop[:3], iop[3:]), "--ct: ImageOrientationPatient")
+    thickness = None
+    pos = [np.asarray([float(x) for x in d.ImagePositionPatient]) @ normal for d in images
+           if "ImagePositionPatient" in d]
+    if len(pos) >= 2:
+        g = np.diff(np.unique(np.round(pos, 4)))
+        thickness = float(np.median(g)) if len(g) else None
+    elif "SliceThickness" in images[0]:
+        thickness = float(images[0].SliceThickness)
+    return CtSeries(uid, frames.pop(), normal, thickness, len(images))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Entry zone
+# ---------------------------------------------------------------------------------------------------------------
+
+def _side_direction(mesh: trimesh.Trimesh, away: np.ndarray) -> tuple[np.ndarray, float]:
+    """The outward normal of the flat side of ``mesh``'s convex hull that faces ``away``: hull faces whose
+    normals agree within FACET_ANGLE_DEG form a side; the side scoring highest on area x cos^4(angle to
+    ``away``) within ENTRY_CONE_DEG wins. Returns (unit normal, side area mm^2). The hull spans a staircase's
+    outer corners, which lie on a plane parallel to the true base."""
+    hull = mesh.convex_hull
+    normals = np.asarray(hull.face_normals)
+    areas = np.asarray(hull.area_faces)
+    dots = normals @ away
+    cand = np.flatnonzero(dots > np.cos(np.radians(ENTRY_CONE_DEG)))
+    if not len(cand):
+        raise CaseError("implant: no side of the implant faces away from the targets; give the entry zone "
+                        "(--entry-center/--entry-normal/--entry-radius)")
+    close = (normals[cand] @ normals[cand].T) > np.cos(np.radians(FACET_ANGLE_DEG))
+    side_area = close.astype(float) @ areas[cand]
+    score = side_area * np.clip(dots[cand], 0, 1) ** 4
+    best = int(np.argmax(score))
+    seed = normals[cand[best]]
+    # the side's exact plane: the largest coplanar facet of the hull near the seed's direction (a mean of the
+    # cluster's normals would lean toward the rounded edges around a flat base)
+    facets = [(float(a), n) for a, n in zip(hull.facets_area, hull.facets_normal) if n @ seed > np.cos(
+        np.radians(FACET_ANGLE_DEG))]
+    if facets:
+        n = max(facets, key=lambda x: x[0])[1]
+    else:
+        members = cand[close[best]]
+        n = (areas[members, None] * normals[members]).sum(axis=0)
+    return n / np.linalg.norm(n), float(side_area[best])
+
+
+def _flat_face(mesh: trimesh.Trimesh, normal: np.ndarray, level_mm: float | None = None):
+    """The largest planar facet of ``mesh`` with outward normal within FACET_ANGLE_DEG of ``normal`` (and, if
+    ``level_mm`` is given, lying at ``x . normal = level_mm`` within 0.01 mm): (face indices, area) or None."""
+    best = None
+    cos = np.cos(np.radians(FACET_ANGLE_DEG))
+    groups = [np.asarray(f) for f in mesh.facets]
+    single = np.setdiff1d(np.arange(len(mesh.faces)), np.concatenate(groups) if groups else [])
+    groups += [np.array([i]) for i in single if mesh.face_normals[i] @ normal > cos]
+    for faces in groups:
+        fn = mesh.face_normals[faces[0]]
+        if fn @ normal <= cos:
+            continue
+        if level_mm is not None and abs(float(mesh.triangles_center[faces[0]] @ normal) - level_mm) > 0.01:
+            continue
+        area = float(mesh.area_faces[faces].sum())
+        if best is None or area > best[1]:
+            best = (faces, area)
+    return best
+
+
+def _disc_in_face(mesh: trimesh.Trimesh, faces: np.ndarray) -> tuple[np.ndarray, float]:
+    """The face's area centroid (or, if that lies outside it, its triangle centre deepest inside) and the
+    distance from there to the face's boundary (mm)."""
+    tri = mesh.triangles[faces]
+    area = mesh.area_faces[faces]
+    centroid = (tri.mean(axis=1) * area[:, None]).sum(axis=0) / area.sum()
+    edges = np.sort(mesh.faces[faces][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    uniq, count = np.unique(edges, axis=0, return_counts=True)
+    boundary = mesh.vertices[uniq[count == 1]]  # (b, 2, 3)
+
+    def clearance(p: np.ndarray) -> np.ndarray:
+        a, b = boundary[:, 0], boundary[:, 1]
+        ab = b - a
+        t = np.clip(np.einsum("pj,bj->pb", p, ab) - (a * ab).sum(1), 0, None) / np.maximum((ab * ab).sum(1), 1e-18)
+        t = np.clip(t, 0, 1)
+        closest = a[None] + t[..., None] * ab[None]
+        return np.linalg.norm(p[:, None] - closest, axis=2).min(axis=1)
+
+    inside = trimesh.triangles.points_to_barycentric(tri, np.repeat(centroid[None], len(tri), axis=0))
+    if np.any(np.all(inside >= -1e-9, axis=1)):
+        return centroid, float(clearance(centroid[None])[0])
+    centres = tri.mean(axis=1)
+    c = clearance(centres)
+    k = int(np.argmax(c))
+    return centres[k], float(c[k])
+
+
+@dataclass(frozen=True)
+class EntryChoice:
+    center_mm: np.ndarray
+    normal: np.ndarray
+    radius_mm: float
+    how: str
+    implant: trimesh.Trimesh  # trimmed, if it was
+    removed_mm3: float
+
+
+def choose_entry(implant: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], *, stack_normal: np.ndarray | None,
+                 stack_thickness_mm: float | None, center=None, normal=None, radius_mm: float | None = None) -> EntryChoice:
+    """The entry zone (given, or the default: the flat face away from the targets) and the implant, trimmed to a
+    flat entry plane when its base is a staircase of contours oblique to it."""
+    given = center is not None
+    if given:
+        b = _unit(normal, "--entry-normal")
+        how = "given"
+    else:
+        vol = np.array([t.volume for t in targets])
+        tc = (np.array([t.center_mass for t in targets]) * vol[:, None]).sum(axis=0) / vol.sum()
+        away = implant.center_mass - tc
+        if np.linalg.norm(away) < 1e-6:
+            raise CaseError("implant: its centroid coincides with the targets'; give the entry zone "
+                            "(--entry-center/--entry-normal/--entry-radius)")
+        away = away / np.linalg.norm(away)
+        b, _ = _side_direction(implant, away)
+        how = (f"default: the flat side of the implant facing away from the targets (direction [{away[0]:.3f}, "
+               f"{away[1]:.3f}, {away[2]:.3f}]), its normal {np.degrees(np.arccos(np.clip(b @ away, -1, 1))):.1f} "
+               "deg from it")
+    staircase = stack_normal is not None and abs(float(stack_normal @ b)) < np.cos(np.radians(STAIRCASE_ANGLE_DEG))
+    removed = 0.0
+    level = None
+    if staircase:
+        heights = implant.vertices @ b
+        if given:
+            level = float(np.asarray(center, dtype=float) @ b)
+        else:
+            step = float(stack_thickness_mm or 0.0) * abs(float(stack_normal @ b))
+            level = float(heights.max()) - step - TRIM_EXTRA_MM
+        m = to_manifold(implant)
+        trimmed = m.trim_by_plane((-b).tolist(), -level)
+        if trimmed.is_empty():
+            raise CaseError("implant: trimming its staircase base to the entry plane leaves nothing")
+        removed = float(m.volume() - trimmed.volume())
+        implant = from_manifold(trimmed)
+        how += (f"; the base was a staircase (contour planes {np.degrees(np.arccos(min(1.0, abs(stack_normal @ b)))):.1f}"
+                f" deg oblique to it), trimmed flat at {level:.3f} mm along the entry normal")
+    if given:
+        return EntryChoice(np.asarray(center, dtype=float), b, float(radius_mm), how, implant, removed)
+    face = _flat_face(implant, b, level)
+    if face is None:
+        raise CaseError("implant: no flat face on the side away from the targets; give the entry zone "
+                        "(--entry-center/--entry-normal/--entry-radius)")
+    faces, _ = face
+    c, clear = _disc_in_face(implant, faces)
+    fn = implant.face_normals[faces]
+    n = (implant.area_faces[faces, None] * fn).sum(axis=0)
+    n = n / np.linalg.norm(n)
+    c, _, _ = trimesh.proximity.closest_point(implant, c[None])
+    r = min(ENTRY_MAX_RADIUS_MM, clear - ENTRY_MARGIN_MM)
+    if r <= 0:
+        raise CaseError(f"implant: its flat face away from the targets is too small for an entry disc (a disc of "
+                        f"{clear:.2g} mm radius fits); give the entry zone (--entry-center/--entry-normal/--entry-radius)")
+    return EntryChoice(c[0], n, float(r), how + f"; centre = the face's centroid, radius {r:.2f} mm "
+                       f"(the face holds {clear:.2f} mm, less {ENTRY_MARGIN_MM:g} mm, at most {ENTRY_MAX_RADIUS_MM:g})",
+                       implant, removed)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Tandem
+# ---------------------------------------------------------------------------------------------------------------
+
+def tandem_from_roi(roi: Roi, implant: trimesh.Trimesh, away: np.ndarray, label: str) -> tuple[dict, str]:
+    """The tandem block from an applicator line ROI (OPEN_* / POINT contours: its points; a thin closed tube: the
+    centroids of its contours): the line's principal axis, pointing away from the base; the os where it leaves
+    the implant toward its tip; its length beyond."""
+    closed = [c for c in roi.contours if c.geometric_type == CLOSED_PLANAR]
+    lines = [c for c in roi.contours if c.geometric_type != CLOSED_PLANAR]
+    if not roi.contours:
+        raise CaseError(f"{label}: tandem ROI {roi.name!r} (ROI number {roi.number}) has no contours")
+    if lines:
+        pts = np.concatenate([c.points_mm for c in lines])
+        kind = "line"
+    elif len(closed) >= 2:
+        pts = np.array([c.points_mm.mean(axis=0) for c in closed])
+        kind = "tube (contour centroids)"
+    else:
+        pts = closed[0].points_mm
+        kind = "tube (one contour)"
+    if len(pts) < 2:
+        raise CaseError(f"{label}: tandem ROI {roi.name!r}: expected a line (2 or more points), got {len(pts)} point")
+    p0 = pts.mean(axis=0)
+    _, _, vt = np.linalg.svd(pts - p0)
+    a = vt[0]
+    if a @ away > 0:
+        a = -a
+    t = (pts - p0) @ a
+    off_axis = float(np.linalg.norm((pts - p0) - np.outer(t, a), axis=1).max())
+    tip = p0 + t.max() * a
+    if implant.contains(tip[None])[0]:
+        raise CaseError(f"{label}: tandem ROI {roi.name!r}: its tip lies inside the implant; expected a line that "
+                        "leaves the implant")
+    locs, _, _ = implant.ray.intersects_location(tip[None], -a[None], multiple_hits=True)
+    d = (tip - locs) @ a if len(locs) else np.zeros(0)
+    if not np.any(d > 1e-6):
+        raise CaseError(f"{label}: tandem ROI {roi.name!r}: its line never meets the implant")
+    os_mm = tip - float(d[d > 1e-6].min()) * a
+    length = float((tip - os_mm) @ a)
+    note = (f"tandem from ROI {roi.name!r} ({kind}, {len(pts)} points, at most {off_axis:.2g} mm off its axis): "
+            f"os [{os_mm[0]:.2f}, {os_mm[1]:.2f}, {os_mm[2]:.2f}] mm, direction [{a[0]:.4f}, {a[1]:.4f}, {a[2]:.4f}], "
+            f"{length:.1f} mm beyond the os")
+    return {"length_mm": round(length, 3), "os_mm": [round(float(x), 4) for x in os_mm],
+            "direction": [float(x) for x in a]}, note
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The import
+# ---------------------------------------------------------------------------------------------------------------
+
+def _write_stl(mesh: trimesh.Trimesh, path: Path) -> None:
+    path.write_bytes(trimesh.exchange.stl.export_stl(mesh))
+
+
+def _stack(ss: StructureSet, roi: Roi, role: str, ct: CtSeries | None) -> StackMesh:
+    contours = [c.points_mm for c in ss.closed_contours(roi, role)]
+    return contours_to_mesh(contours, normal=None if ct is None else ct.normal, name=roi.name,
+                            default_thickness_mm=None if ct is None else ct.slice_thickness_mm)
+
+
+def _check_volume(s: StackMesh, roi: Roi, label: str) -> None:
+    if abs(s.volume_error_percent) > VOLUME_TOLERANCE_PERCENT:
+        raise CaseError(f"{label}: ROI {roi.name!r}: its mesh volume {s.mesh_volume_mm3:.1f} mm^3 differs from the "
+                        f"contour stack's {s.contour_stack_volume_mm3:.1f} mm^3 by {s.volume_error_percent:.2f} % "
+                        f"(expected within {VOLUME_TOLERANCE_PERCENT:g} %)")
+
+
+def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tuple[str, float]],
+                         oars: Sequence[tuple[str, float]] = (), implant_roi: str | None = None,
+                         implant_mesh: Path | None = None, tandem_roi: str | None = None, ct_dir: Path | None = None,
+                         entry_center_mm=None, entry_normal=None, entry_radius_mm: float | None = None,
+                         case_name: str | None = None) -> ImportResult:
+    """Write ``out_dir``/case.yaml, one STL per structure and import.json from the structure set ``rs_path``."""
+    from ..case import ContoursSpec, load_case
+
+    rs_path, out_dir = Path(rs_path), Path(out_dir)
+    if not targets:
+        raise CaseError("--target: expected at least one ROI:GY")
+    if (implant_roi is None) == (implant_mesh is None):
+        raise CaseError("--implant/--implant-mesh: expected exactly one of them")
+    given = [entry_center_mm is not None, entry_normal is not None, entry_radius_mm is not None]
+    if any(given) and not all(given):
+        raise CaseError("--entry-center/--entry-normal/--entry-radius: expected all three or none")
+    ss = read_structure_set(rs_path)
+    label = ss.label
+    notes: list[str] = []
+
+    roles: list[tuple[str, Roi, float | None]] = []
+    for role, specs in (("target", targets), ("oar", oars)):
+        for name, gy in specs:
+            if not (float(gy) > 0):
+                raise CaseError(f"--{role}: {name}: expected a positive dose in Gy, got {gy!r}")
+            roles.append((role, ss.roi(name, role), float(gy)))
+    implant_r = ss.roi(implant_roi, "implant") if implant_roi is not None else None
+    tandem_r = ss.roi(tandem_roi, "tandem") if tandem_roi is not None else None
+    used = [r for _, r, _ in roles] + [r for r in (implant_r, tandem_r) if r is not None]
+    seen: dict[int, str] = {}
+    for r in used:
+        if r.number in seen:
+            raise CaseError(f"{label}: ROI {r.name!r} is given twice (as {seen[r.number]} and again)")
+        seen[r.number] = r.name
+    frame = ss.check_one_frame(used)
+    ct = None
+    if ct_dir is not None:
+        ct = read_ct_series(Path(ct_dir), ss)
+        if ct.frame_of_reference_uid != frame:
+            raise CaseError(f"--ct: FrameOfReferenceUID: the CT series has {ct.frame_of_reference_uid}, the ROIs "
+                            f"{frame}; expected the same frame of reference")
+
+    taken = {"implant"}
+    records: list[StructureRecord] = []
+    tissue: list[tuple[str, Roi, float | None, str, StackMesh]] = []
+    for role, roi, gy in roles:
+        s = _stack(ss, roi, role, ct)
+        _check_volume(s, roi, label)
+        tissue.append((role, roi, gy, safe_name(roi.name, taken, f"roi_{roi.number}"), s))
+        notes.extend(s.notes)
+        if s.bodies > 1:
+            notes.append(f"{roi.name}: {s.bodies} separate bodies (kept)")
+
+    implant_stack: StackMesh | None = None
+    if implant_r is not None:
+        implant_stack = _stack(ss, implant_r, "implant", ct)
+        _check_volume(implant_stack, implant_r, label)
+        notes.extend(implant_stack.notes)
+        implant = implant_stack.mesh
+        if implant_stack.bodies != 1:
+            raise CaseError(f"{label}: implant ROI {implant_r.name!r}: expected one body, its contours make "
+                            f"{implant_stack.bodies}")
+    else:
+        try:
+            implant = trimesh.load(str(implant_mesh), force="mesh", process=True)
+        except Exception as exc:
+            raise CaseError(f"--implant-mesh: cannot read {implant_mesh} ({type(exc).__name__})") from None
+        if not (isinstance(implant, trimesh.Trimesh) and implant.is_watertight and implant.is_winding_consistent
+                and implant.volume > 0):
+            raise CaseError(f"--implant-mesh: {implant_mesh}: expected a closed, outward-oriented mesh")
+
+    entry = choose_entry(implant, [t[4].mesh for t in tissue if t[0] == "target"],
+                         stack_normal=None if implant_stack is None else implant_stack.normal,
+                         stack_thickness_mm=None if implant_stack is None else implant_stack.thickness_max_mm,
+                         center=entry_center_mm, normal=entry_normal, radius_mm=entry_radius_mm)
+    implant_out = entry.implant
+    ref_vol = implant_stack.contour_stack_volume_mm3 if implant_stack is not None else float(implant.volume)
+    removed_pct = 100.0 * entry.removed_mm3 / ref_vol
+    if entry.removed_mm3 > 0:
+        trimmed_err = 100.0 * (float(implant_out.volume) - ref_vol) / ref_vol
+        notes.append(f"implant: staircase base trimmed flat for the entry zone: removed {entry.removed_mm3:.1f} mm^3 "
+                     f"({removed_pct:.2f} % of the contour stack); the implant is now {trimmed_err:+.2f} % from it")
+        if abs(trimmed_err) > TRIM_MAX_PERCENT:
+            raise CaseError(f"{label}: implant: trimming its staircase base to a flat entry plane changed its volume "
+                            f"by {trimmed_err:.2f} % (expected within {TRIM_MAX_PERCENT:g} %); give the entry zone")
+
+    # thin overlaps of tissue with the implant: clipped exactly as loading does
+    structs = [Structure(n_, MeshData(n_, frozen(s.mesh.vertices), frozen(s.mesh.faces, dtype=np.int64)),
+                         prescription_gy=gy if role == "target" else None,
+                         d2cc_limit_gy=gy if role == "oar" else None) for role, _, gy, n_, s in tissue]
+    t_structs = [s for s, t in zip(structs, tissue) if t[0] == "target"]
+    o_structs = [s for s, t in zip(structs, tissue) if t[0] == "oar"]
+    t_out, o_out, noted = _contours(t_structs, o_structs, implant_out, ContoursSpec(), label)
+    notes.extend(x.note for x in noted)
+    clipped = {s.name: s.mesh.to_trimesh() for s in (*t_out, *o_out)}
+
+    tandem_block, tandem_note = None, None
+    if tandem_r is not None:
+        tandem_block, tandem_note = tandem_from_roi(tandem_r, implant_out, entry.normal, label)
+        notes.append(tandem_note)
+
+    # files
+    _write_stl(implant_out, out_dir / "implant.stl")
+    imp_name = implant_r.name if implant_r is not None else str(implant_mesh)
+    records.append(StructureRecord(
+        "implant", "implant", imp_name, None if implant_r is None else implant_r.number, "implant.stl",
+        0 if implant_stack is None else implant_stack.contours, 0 if implant_stack is None else implant_stack.planes,
+        *((None, None, None, None) if implant_stack is None else
+          (implant_stack.thickness_min_mm, implant_stack.thickness_median_mm, implant_stack.thickness_max_mm,
+           implant_stack.contour_stack_volume_mm3)),
+        float(implant.volume), None if implant_stack is None else implant_stack.volume_error_percent,
+        1 if implant_stack is None else implant_stack.bodies, 0.0 if implant_stack is None else implant_stack.seconds,
+        float(implant_out.volume),
+        None if implant_stack is None else tuple(float(x) for x in implant_stack.normal)))
+    t_list, o_list = [], []
+    for role, roi, gy, n_, s in tissue:
+        fname = f"{n_}.stl"
+        _write_stl(clipped[n_], out_dir / fname)
+        (t_list if role == "target" else o_list).append(
+            {"name": n_, "mesh": fname, ("prescription_gy" if role == "target" else "d2cc_limit_gy"): gy})
+        records.append(StructureRecord(n_, role, roi.name, roi.number, fname, s.contours, s.planes,
+                                       s.thickness_min_mm, s.thickness_median_mm, s.thickness_max_mm,
+                                       s.contour_stack_volume_mm3, s.mesh_volume_mm3, s.volume_error_percent,
+                                       s.bodies, s.seconds, float(clipped[n_].volume),
+                                       tuple(float(x) for x in s.normal)))
+
+    patient, pnotes = sanitize(ss.patient, PATIENT_ATTRIBUTES, "patient")
+    study, snotes = sanitize(ss.study, STUDY_ATTRIBUTES, "study")
+    notes.extend(pnotes + snotes)
+    if not study.get("StudyInstanceUID"):
+        raise CaseError(f"{label}: StudyInstanceUID: missing or invalid; the export needs the patient's study")
+    dicom = {"source": str(rs_path.name), "patient": patient, "study": study, "frame_of_reference_uid": frame,
+             "structure_set_sop_instance_uid": ss.sop_instance_uid,
+             "referenced_series_uid": ct.series_uid if ct is not None else ss.referenced_series_uid,
+             "roi_numbers": {r.name: r.roi_number for r in records if r.roi_number is not None},
+             "roi_names": {r.name: r.roi_name for r in records if r.roi_number is not None}}
+    name = case_name or safe_name(ss.structure_set_label or rs_path.stem, set(), "dicom_case")
+    spec = {"name": name,
+            "description": f"imported from the DICOM RT Structure Set {rs_path.name} by jointopt import-dicom "
+                           "(patient coordinates; see import.json)",
+            "implant": {"mesh": "implant.stl", "voids": []},
+            "entry": {"center_mm": [round(float(x), 6) for x in entry.center_mm],
+                      "normal": [float(x) for x in entry.normal], "radius_mm": round(float(entry.radius_mm), 3)},
+            "targets": t_list, "oars": o_list, "dicom": dicom}
+    if tandem_block is not None:
+        spec["tandem"] = tandem_block
+    case_path = out_dir / "case.yaml"
+    case_path.write_text(yaml.safe_dump(spec, sort_keys=False, width=110))
+    case = load_case(case_path)  # the written case must load (raises CaseError with its one line if not)
+    notes.extend(f"on load: {n}" for n in case.notes)
+
+    result = ImportResult(case_path=case_path, case_name=name, structures=tuple(records),
+                          entry_center_mm=tuple(float(x) for x in entry.center_mm),
+                          entry_normal=tuple(float(x) for x in entry.normal), entry_radius_mm=float(entry.radius_mm),
+                          entry_how=entry.how, base_trim_removed_mm3=entry.removed_mm3,
+                          base_trim_removed_percent=removed_pct, tandem=tandem_block, notes=tuple(notes))
+    (out_dir / "import.json").write_text(json.dumps(result.to_json(), indent=2))
+    return result

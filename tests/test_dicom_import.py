@@ -1,0 +1,233 @@
+"""RT Structure Set import: structure sets written from the bundled phantoms' meshes (jointopt.testing.rtstruct),
+imported, loaded and (once) solved; contours -> meshes on holes, several contours per plane, uneven and oblique
+planes; every bad input a one-line CaseError naming the ROI or attribute."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from jointopt.case import load_case
+from jointopt.dicom.contour_mesh import contours_to_mesh
+from jointopt.dicom.import_case import import_structure_set
+from jointopt.dicom.rtstruct_read import read_structure_set
+from jointopt.dicom.slicing import slice_mesh
+from jointopt.status import CaseError
+from jointopt.testing.phantoms import gyn1_meshes
+from jointopt.testing.rtstruct import write_rtstruct
+
+TARGETS = [("side_tumor", 7.0), ("TOP_TUMOR", 7.0)]  # case-insensitive ROI names
+TANDEM = np.array([[0.0, 0.0, -15.0], [0.0, 0.0, 20.0], [0.0, 0.0, 110.0]])
+
+
+@pytest.fixture(scope="module")
+def gyn1():
+    return gyn1_meshes()
+
+
+def _rotation(deg: float, axis=(1.0, 0.3, 0.0)) -> np.ndarray:
+    return trimesh.transformations.rotation_matrix(np.radians(deg), np.asarray(axis) / np.linalg.norm(axis))
+
+
+def _contours(mesh, **kw):
+    return [p for plane in slice_mesh(mesh, **kw) for p in plane.polygons_mm]
+
+
+# ------------------------------------------------------------------------------------------------------------
+# slicing and contours -> mesh
+# ------------------------------------------------------------------------------------------------------------
+
+def test_slice_mesh_planes_reproduce_the_volume(gyn1):
+    mesh = gyn1["bladder"]
+    planes = slice_mesh(mesh, spacing_mm=2.0)
+    assert len(planes) == 30 and all(p.polygons_mm for p in planes)  # extent 60 mm, first plane 1 mm inside
+    assert planes[0].offset_mm == pytest.approx(mesh.bounds[0, 2] + 1.0)
+    for p in planes:
+        for poly in p.polygons_mm:
+            assert np.allclose(poly[:, 2], p.offset_mm) and not np.allclose(poly[0], poly[-1])
+    stack = sum(contours_to_mesh(_contours(mesh, spacing_mm=2.0)).contour_stack_volume_mm3 for _ in [0])
+    assert stack == pytest.approx(mesh.volume, rel=0.01)
+
+
+def test_hollow_cylinder_even_odd_uneven_spacing_and_two_per_plane():
+    outer = trimesh.creation.cylinder(radius=15.0, height=30.0, sections=96)
+    inner = trimesh.creation.cylinder(radius=7.0, height=40.0, sections=96)
+    tube = trimesh.boolean.difference([outer, inner], engine="manifold")
+    other = trimesh.creation.box((8.0, 8.0, 20.0)).apply_translation((40.0, 0.0, 0.0))
+    both = trimesh.util.concatenate([tube, other])
+    offsets = np.concatenate([np.arange(-14.5, -5, 1.0), np.arange(-4.5, 5, 2.5), np.arange(5.5, 15, 1.5)])
+    planes = slice_mesh(both, offsets_mm=offsets)
+    assert max(len(p.polygons_mm) for p in planes) == 3  # outer, hole, box
+    res = contours_to_mesh([q for p in planes for q in p.polygons_mm], name="tube")
+    true = np.pi * (15**2 - 7**2) * 30.0 + 8 * 8 * 20
+    assert res.bodies == 2 and res.mesh.is_watertight and res.mesh.is_winding_consistent and res.mesh.volume > 0
+    assert abs(res.volume_error_percent) < 0.01
+    assert res.contour_stack_volume_mm3 == pytest.approx(true, rel=0.03)  # the ends' slabs: uneven spacing
+    assert res.thickness_min_mm == pytest.approx(1.0) and res.thickness_max_mm == pytest.approx(2.5)
+    # the hole is a hole: the axis is outside the mesh, the wall inside
+    assert list(res.mesh.contains([[0.0, 0.0, 0.0], [11.0, 0.0, 0.0]])) == [False, True]
+
+
+def test_oblique_planes_fitted_normal_and_speed(gyn1):
+    tilt = np.array([np.sin(np.radians(25)), 0.2, np.cos(np.radians(25))])
+    tilt /= np.linalg.norm(tilt)
+    mesh = gyn1["implant"].copy().apply_transform(_rotation(30))
+    cs = [np.round(c, 2) for c in _contours(mesh, normal=tilt, spacing_mm=0.5)]  # DICOM keeps 0.01 mm
+    assert len(cs) > 140
+    res = contours_to_mesh(cs, name="implant")
+    assert abs(res.normal @ tilt) == pytest.approx(1.0, abs=1e-6)
+    assert abs(res.volume_error_percent) < 0.01 and res.bodies == 1
+    assert res.mesh_volume_mm3 == pytest.approx(mesh.volume, rel=0.005)
+    assert res.seconds < 10.0
+
+
+def test_contours_not_on_parallel_planes_are_refused():
+    box = trimesh.creation.box((10.0, 10.0, 10.0))
+    cs = _contours(box, spacing_mm=2.0) + _contours(box, normal=(1.0, 0.0, 0.0), spacing_mm=2.0)[:1]
+    with pytest.raises(CaseError, match=r"ROI 'mixed': contour \d+ is not in a plane") as exc:
+        contours_to_mesh(cs, name="mixed")
+    assert "\n" not in str(exc.value)
+
+
+# ------------------------------------------------------------------------------------------------------------
+# import
+# ------------------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def axial(tmp_path_factory, gyn1):
+    d = tmp_path_factory.mktemp("axial")
+    rs = write_rtstruct(d / "RS.dcm", gyn1, spacing_mm=2.5, line_rois={"Tandem": TANDEM}, empty_rois=["Areola"],
+                        patient={"PatientName": "Test^Gyn", "PatientID": "T1", "PatientBirthDate": "UNKNOWN",
+                                 "PatientSex": "F"})
+    out = d / "case"
+    out.mkdir()
+    res = import_structure_set(rs, out, targets=TARGETS, oars=[("Bladder", 6.0), ("rectum", 4.5)],
+                               implant_roi="implant", tandem_roi="tandem")
+    return rs, out, res
+
+
+def test_axial_import_volumes_entry_tandem_and_dicom_block(axial):
+    rs, out, res = axial
+    recs = {r.name: r for r in res.structures}
+    assert set(recs) == {"implant", "side_tumor", "top_tumor", "bladder", "rectum"}
+    for r in recs.values():
+        assert abs(r.volume_error_percent) < 3.0 and r.bodies == 1 and r.planes >= 8
+        assert r.contours >= r.planes and r.slab_thickness_median_mm == pytest.approx(2.5)
+        m = trimesh.load(out / r.file, force="mesh")
+        assert m.is_watertight and m.is_winding_consistent and m.volume > 0
+    # default entry: gyn1's base z = 0, outward -z, away from the targets; no staircase on axial planes
+    assert np.allclose(res.entry_center_mm, (0, 0, 0), atol=0.5)
+    assert np.allclose(res.entry_normal, (0, 0, -1), atol=1e-6)
+    assert res.entry_radius_mm == pytest.approx(12.0) and res.base_trim_removed_mm3 == 0.0
+    assert res.tandem["direction"] == pytest.approx([0, 0, 1], abs=1e-6)
+    assert res.tandem["length_mm"] == pytest.approx(110.0 - res.tandem["os_mm"][2], abs=1e-3)
+    case = load_case(res.case_path)
+    d = case.spec.dicom
+    assert d.patient["PatientBirthDate"] == "" and d.patient["PatientID"] == "T1"
+    assert any("PatientBirthDate 'UNKNOWN'" in n for n in res.notes)
+    ss = read_structure_set(rs)
+    assert d.structure_set_sop_instance_uid == ss.sop_instance_uid
+    assert d.frame_of_reference_uid == ss.rois[0].frame_of_reference_uid
+    assert d.referenced_series_uid == ss.referenced_series_uid
+    assert d.roi_numbers == {"implant": 1, "side_tumor": 2, "top_tumor": 3, "bladder": 4, "rectum": 5}
+    assert d.roi_names["top_tumor"] == "top_tumor"
+    assert [t.prescription_gy for t in case.targets] == [7.0, 7.0] and case.oars[1].d2cc_limit_gy == 4.5
+    assert case.spec.tandem is not None
+    record = json.loads((out / "import.json").read_text())
+    assert record["case_name"] == res.case_name and len(record["structures"]) == 5
+
+
+def test_axial_import_solves(axial):
+    from jointopt.pipeline import solve
+
+    case = load_case(axial[2].case_path).without_guides()
+    plan, _ = solve(case, method="rrt", dose=True)
+    assert plan["status"] == "ok", plan.get("failures")
+
+
+def test_oblique_rotated_import_trims_the_staircase(tmp_path, gyn1):
+    rot = _rotation(20.0)
+    meshes = {k: gyn1[k].copy().apply_transform(rot) for k in ("implant", "side_tumor", "top_tumor")}
+    tilt = (np.sin(np.radians(25)), 0.0, np.cos(np.radians(25)))  # planes oblique to the rotated base too
+    rs = write_rtstruct(tmp_path / "RS.dcm", meshes, normal=tilt, spacing_mm=2.5)
+    out = tmp_path / "case"
+    out.mkdir()
+    res = import_structure_set(rs, out, targets=[("side_tumor", 7.0), ("top_tumor", 7.0)], implant_roi="IMPLANT")
+    base_n = rot[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    assert np.degrees(np.arccos(np.clip(np.dot(res.entry_normal, base_n), -1, 1))) < 0.5
+    assert np.linalg.norm(np.asarray(res.entry_center_mm) - rot[:3, 3]) < 3.0  # near the rotated origin
+    assert "staircase" in res.entry_how and 0 < res.base_trim_removed_percent < 5.0
+    imp = next(r for r in res.structures if r.name == "implant")
+    assert abs(imp.written_volume_mm3 / imp.contour_stack_volume_mm3 - 1) < 0.05
+    assert abs(imp.volume_error_percent) < 3.0
+    case = load_case(res.case_path)
+    assert case.entry.radius_mm >= 8.0
+
+
+# ------------------------------------------------------------------------------------------------------------
+# bad input: one line naming the ROI or attribute
+# ------------------------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def small(gyn1):
+    return {k: gyn1[k] for k in ("implant", "side_tumor")}
+
+
+def _bad(tmp_path, meshes, match, write=None, **kw):
+    rs = write_rtstruct(tmp_path / "RS.dcm", meshes, spacing_mm=5.0, **(write or {}))
+    out = tmp_path / "out"
+    out.mkdir()
+    args = {"targets": [("side_tumor", 7.0)], "implant_roi": "implant", **kw}
+    with pytest.raises(CaseError, match=match) as exc:
+        import_structure_set(rs, out, **args)
+    assert "\n" not in str(exc.value)
+    return str(exc.value)
+
+
+def test_not_a_structure_set(tmp_path, small):
+    _bad(tmp_path, small, "Modality: expected RTSTRUCT", write={"modality": "RTPLAN"})
+
+
+def test_wrong_sop_class(tmp_path, small):
+    _bad(tmp_path, small, "SOPClassUID: expected", write={"sop_class_uid": "1.2.840.10008.5.1.4.1.1.481.5"})
+
+
+def test_roi_without_contours(tmp_path, small):
+    _bad(tmp_path, small, "'Areola' .*has no contours", write={"empty_rois": ["Areola"]},
+         oars=[("areola", 5.0)])
+
+
+def test_open_contour(tmp_path, small):
+    _bad(tmp_path, small, "'side_tumor': expected CLOSED_PLANAR .* OPEN_PLANAR",
+         write={"open_contour_roi": "side_tumor"})
+
+
+def test_mixed_frames_of_reference(tmp_path, small):
+    msg = _bad(tmp_path, small, "ReferencedFrameOfReferenceUID: expected one frame of reference",
+               write={"second_frame_roi": "side_tumor"})
+    assert "'side_tumor' on" in msg and "'implant' on" in msg
+
+
+def test_missing_roi_lists_the_rois(tmp_path, small):
+    _bad(tmp_path, small, "'HR-CTV': no such ROI .*'implant', 'side_tumor'", targets=[("HR-CTV", 7.0)])
+
+
+@pytest.mark.skipif(not os.environ.get("JOINTOPT_CLINICAL_RTSTRUCT"),
+                    reason="JOINTOPT_CLINICAL_RTSTRUCT not set (path of a clinical RTSTRUCT, e.g. dicompyler-core's "
+                           "tests/testdata/example_data/rtss.dcm)")
+def test_clinical_structure_set_contours_to_meshes():
+    ss = read_structure_set(Path(os.environ["JOINTOPT_CLINICAL_RTSTRUCT"]))
+    done = 0
+    for roi in ss.rois:
+        closed = [c.points_mm for c in roi.contours if c.geometric_type == "CLOSED_PLANAR"]
+        if len(closed) < 2:
+            continue
+        res = contours_to_mesh(closed, name=roi.name)
+        assert abs(res.volume_error_percent) < 3.0, roi.name
+        assert res.mesh.is_watertight and res.mesh.volume > 0
+        done += 1
+    assert done > 0
