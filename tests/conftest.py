@@ -4,7 +4,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import numpy as np
+if os.environ.get("PYTEST_XDIST_WORKER"):  # one core per worker: no oversubscription by BLAS or the dose kernel
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "JOINTOPT_DOSE_THREADS"):
+        os.environ.setdefault(_var, "1")
+
+import numpy as np  # noqa: E402
 import pytest
 import trimesh
 import yaml
@@ -123,3 +127,11 @@ def gyn1_compare(tmp_path_factory):
 @pytest.fixture(scope="session")
 def rng():
     return np.random.default_rng(12345)
+
+
+def pytest_collection_modifyitems(config, items):
+    """With pytest-xdist (``-n 2 --dist loadgroup``, README's test command) every module runs on one worker, so
+    its module fixtures are built once; the tests that share the session's gyn1 compare run together."""
+    for item in items:
+        group = "gyn1_compare" if "gyn1_compare" in getattr(item, "fixturenames", ()) else item.module.__name__
+        item.add_marker(pytest.mark.xdist_group(group))

@@ -338,7 +338,8 @@ def test_gyn1_layout_refines_to_verified_shorter_channels(record_property):
     elapsed = time.perf_counter() - t0
     channels = [r.channel for r in results]
     for key in ("mode", "status", "iterations", "replaced", "initial_length_mm", "final_length_mm"):
-        record_property(key, stats[key])
+        value = stats[key]
+        record_property(key, getattr(value, "value", value))  # plain values: xdist sends them between processes
     record_property("time_s", elapsed)
     assert _verified(case, channels)[0] == []
     assert stats["final_length_mm"] <= sum(c.length_mm for c in layout.channels) + 1e-9
