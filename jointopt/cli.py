@@ -270,6 +270,15 @@ def import_dicom(rs_file: Path = typer.Argument(..., help="RT Structure Set (RS*
                  entry_normal: Optional[str] = typer.Option(None, "--entry-normal", help="X,Y,Z outward unit normal"),
                  entry_radius: Optional[float] = typer.Option(None, "--entry-radius", help="mm"),
                  name: Optional[str] = typer.Option(None, "--name", help="case name (default from the structure set)"),
+                 surface: str = typer.Option("smooth", "--surface", help="contours -> meshes: smooth (shape-based "
+                                             "interpolation, default) or slabs (the contour stack as it is)"),
+                 dose_optimizer: str = typer.Option("dose_volume", "--dose-optimizer",
+                                                    help="dose_volume (the OAR D2cc limits hold exactly; default) or lp"),
+                 source: Optional[str] = typer.Option(None, "--source", help="source model (default GammaMedPlus-HDR)"),
+                 air_kerma: Optional[float] = typer.Option(None, "--air-kerma-strength-U",
+                                                           help="the source's S_K in U (default 40700)"),
+                 air_kerma_when: Optional[str] = typer.Option(None, "--air-kerma-reference",
+                                                              help="when the source had that S_K, ISO 8601"),
                  force: bool = typer.Option(False, "--force", help="replace jointopt's own files in --out")):
     """Turn a DICOM RT Structure Set into a case: case.yaml, one closed mesh per structure (patient
     coordinates) and import.json (volumes against the contour stacks, the entry zone chosen, notes)."""
@@ -289,6 +298,14 @@ def import_dicom(rs_file: Path = typer.Argument(..., help="RT Structure Set (RS*
     if name is not None and (not name or any(c in name for c in "/\\ \t\n")):
         _fail(f"--name: expected a non-empty name without spaces or slashes, got {name!r}")
     center, normal = _vector(entry_center, "--entry-center"), _vector(entry_normal, "--entry-normal")
+    if surface not in ("smooth", "slabs"):
+        _fail(f"--surface: expected smooth or slabs, got {surface!r}")
+    if dose_optimizer not in ("dose_volume", "lp"):
+        _fail(f"--dose-optimizer: expected dose_volume or lp, got {dose_optimizer!r}")
+    if air_kerma is not None and not 0 < air_kerma < float("inf"):
+        _fail(f"--air-kerma-strength-U: expected a positive number of U, got {air_kerma:g}")
+    dwell = {k: v for k, v in (("source", source), ("air_kerma_strength_U", air_kerma),
+                               ("air_kerma_reference_datetime", air_kerma_when)) if v is not None}
     try:
         from .dicom.import_case import import_structure_set
 
@@ -299,7 +316,8 @@ def import_dicom(rs_file: Path = typer.Argument(..., help="RT Structure Set (RS*
             res = import_structure_set(rs_file, Path(stage), targets=targets, oars=oars, implant_roi=implant,
                                        implant_mesh=implant_mesh, tandem_roi=tandem, ct_dir=ct,
                                        entry_center_mm=center, entry_normal=normal, entry_radius_mm=entry_radius,
-                                       case_name=name)
+                                       case_name=name, surface=surface, dwell=dwell,
+                                       dose={"optimizer": dose_optimizer})
     except CaseError as exc:
         _fail(str(exc))
     for n in res.notes:

@@ -77,6 +77,24 @@ def design_mould(rs: Path, *, target_roi: str, footprint_mm: float, thickness_mm
     return max(parts, key=lambda p: p.volume) if len(parts) > 1 else mould
 
 
+def rotated_copy(rs: Path, out: Path, deg: float, axis=(1.0, 0.3, 0.0)) -> np.ndarray:
+    """Write ``rs`` with every contour point rigidly rotated by ``deg`` about ``axis`` through the origin (as if
+    the patient had been scanned and contoured on a rotated CT: the same contours on oblique planes); returns the
+    4x4 transform."""
+    import pydicom
+
+    from jointopt.dicom.common import ds_list
+
+    T = trimesh.transformations.rotation_matrix(np.radians(deg), np.asarray(axis) / np.linalg.norm(axis))
+    ds = pydicom.dcmread(rs)
+    for roi in ds.ROIContourSequence:
+        for c in roi.get("ContourSequence", []):
+            pts = np.asarray([float(v) for v in c.ContourData]).reshape(-1, 3)
+            c.ContourData = ds_list((pts @ T[:3, :3].T + T[:3, 3]).ravel(), sig=8)
+    ds.save_as(out)
+    return T
+
+
 def _run(cmd, **kw):
     t0 = time.perf_counter()
     r = subprocess.run([str(x) for x in cmd], capture_output=True, text=True, **kw)
@@ -92,13 +110,19 @@ def main(argv=None) -> int:
     ap.add_argument("--footprint-mm", type=float, default=60.0)
     ap.add_argument("--thickness-mm", type=float, default=15.0)
     ap.add_argument("--prescription-gy", type=float, default=5.0)
+    ap.add_argument("--rotate-deg", type=float, default=0.0,
+                    help="rotate the whole structure set rigidly (contours on oblique planes)")
     a = ap.parse_args(argv)
     rs = a.rtstruct or find_rtstruct(a.cache)
     a.work.mkdir(parents=True, exist_ok=True)
     mould = design_mould(rs, target_roi="Tumor Bed", footprint_mm=a.footprint_mm, thickness_mm=a.thickness_mm)
+    if a.rotate_deg:
+        mould.apply_transform(rotated_copy(rs, a.work / "RS_rotated.dcm", a.rotate_deg))
+        rs = a.work / "RS_rotated.dcm"
     mould.export(a.work / "mould.stl")
     jo = [sys.executable, "-m", "jointopt.cli"]
-    rec = {"rtstruct": str(rs), "mould_volume_cm3": round(mould.volume / 1000, 2), "method": a.method}
+    rec = {"rtstruct": str(rs), "rotate_deg": a.rotate_deg, "mould_volume_cm3": round(mould.volume / 1000, 2),
+           "method": a.method}
     r, rec["import_s"] = _run([*jo, "import-dicom", rs, "--out", a.work / "case", "--implant-mesh", a.work / "mould.stl",
                                "--target", f"Tumor Bed:{a.prescription_gy}", "--oar", "Heart:3", "--oar",
                                "Lt Lung:4", "--name", "breast_mould"])

@@ -425,6 +425,22 @@ def min_distance_mm(points_mm, dwell_positions_mm):
     return cKDTree(dwell_positions_mm).query(points_mm)[0]
 
 
+def channel_distance_mm(points_mm, polylines: dict, step_mm: float = 0.25):
+    """Distance from each point to the nearest channel polyline (sampled every ``step_mm``; the error is at
+    most step_mm / 2 above the exact distance)."""
+    from scipy.spatial import cKDTree
+    samples = []
+    for poly in polylines.values():
+        poly = np.asarray(poly, dtype=float).reshape(-1, 3)
+        for a, b in zip(poly[:-1], poly[1:]):
+            k = max(1, int(np.ceil(np.linalg.norm(b - a) / step_mm)))
+            samples.append(a + np.linspace(0.0, 1.0, k, endpoint=False)[:, None] * (b - a))
+        samples.append(poly[-1:])
+    if not samples:
+        return np.full(len(points_mm), np.inf)
+    return cKDTree(np.vstack(samples)).query(points_mm)[0]
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # CLI
 # ---------------------------------------------------------------------------------------------------------------
@@ -456,13 +472,17 @@ def main(argv=None) -> int:
     ap.add_argument("--source", help="TG-43 data file prefix (default: from SourceModelID)")
     ap.add_argument("--dose-range-gy", default="1,inf", help="compare voxels with LO <= dose <= HI (Gy), 'LO,HI'")
     ap.add_argument("--min-distance-mm", type=float, default=5.0, help="compare voxels at least this far from dwells")
+    ap.add_argument("--min-channel-distance-mm", type=float, default=2.0,
+                    help="... and at least this far from every channel axis (not inside a catheter, where a "
+                         "fraction of a degree in the source direction on the cable-side axis changes F by percent)")
     ap.add_argument("--tolerance-percent", type=float, default=1.0)
     args = ap.parse_args(argv)
     try:
         plan = read_plan(args.rtplan)
         prefix = args.source or source_prefix(plan.model_id, plan.manufacturer)
         src = load_source(prefix, Path(args.data_dir))
-        dw = plan_dwells(plan, read_channel_polylines(args.rtstruct))
+        polylines = read_channel_polylines(args.rtstruct)
+        dw = plan_dwells(plan, polylines)
         print(f"source {prefix} (Lambda {src.lambda_cgy_per_h_per_U} cGy/h/U, L {src.length_cm} cm); "
               f"S_K {plan.sk_U:g} U as ReferenceAirKermaRate (reference {plan.reference_datetime or '?'}; "
               f"no decay applied); {len(dw.times_s)} dwells, total {dw.times_s.sum():.2f} s")
@@ -491,12 +511,14 @@ def main(argv=None) -> int:
                 hi = min(hi, grid.cap_gy * (1 - 1e-3) - grid.scaling_gy)
             dist = min_distance_mm(grid.points_mm, dw.positions_mm)
             sel = (grid.dose_gy >= lo) & (grid.dose_gy <= hi) & (dist >= args.min_distance_mm)
+            sel[sel] &= channel_distance_mm(grid.points_mm[sel], polylines) >= args.min_channel_distance_mm
             new = np.zeros_like(grid.dose_gy)
             new[sel] = dose_gy(src, grid.points_mm[sel], dw.positions_mm, dw.directions, dw.times_s, plan.sk_U)
             st = compare(grid.dose_gy, new, sel)
             cap = f", cap {grid.cap_gy:g} Gy (DoseComment)" if grid.cap_gy is not None else ""
             print(f"RT Dose comparison: {st['n']} of {grid.dose_gy.size} voxels ({lo:g} <= D <= {hi:g} Gy{cap}, "
-                  f">= {args.min_distance_mm:g} mm from every dwell); grid step {grid.scaling_gy:.3g} Gy")
+                  f">= {args.min_distance_mm:g} mm from every dwell, >= {args.min_channel_distance_mm:g} mm from "
+                  f"every channel axis); grid step {grid.scaling_gy:.3g} Gy")
             if st["n"] == 0:
                 raise InputError(f"{args.rtdose}: no voxel in the chosen dose range and distance")
             print("  |rel diff| %   median     p95      p99      max    mean(signed)")

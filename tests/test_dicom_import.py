@@ -1,6 +1,8 @@
 """RT Structure Set import: structure sets written from the bundled phantoms' meshes (jointopt.testing.rtstruct),
-imported, loaded and (once) solved; contours -> meshes on holes, several contours per plane, uneven and oblique
-planes; every bad input a one-line CaseError naming the ROI or attribute."""
+imported, loaded and (once) solved; contours -> meshes (the smooth surface and the slab stack) on holes, several
+contours per plane, uneven and oblique planes, gaps; the smooth surface follows the true anatomy (its normals, the
+implant faces that see a target) where the staircase does not; every bad input a one-line CaseError naming the
+ROI or attribute."""
 from __future__ import annotations
 
 import json
@@ -11,6 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from jointopt.candidates import mark_faces
 from jointopt.case import load_case
 from jointopt.dicom.contour_mesh import contours_to_mesh
 from jointopt.dicom.import_case import import_structure_set
@@ -53,7 +56,20 @@ def test_slice_mesh_planes_reproduce_the_volume(gyn1):
     assert stack == pytest.approx(mesh.volume, rel=0.01)
 
 
-def test_hollow_cylinder_even_odd_uneven_spacing_and_two_per_plane():
+def _check_mesh(res, bodies=1):
+    """What every reconstruction must be: closed, outward, its bodies, the contour stack's volume; the smooth
+    one also without needle triangles and of a moderate size."""
+    m = res.mesh
+    assert m.is_watertight and m.is_winding_consistent and m.volume > 0 and res.bodies == bodies
+    if res.method == "slabs":
+        assert abs(res.volume_error_percent) < 0.01
+    else:
+        assert abs(res.volume_error_percent) < 0.05 and abs(res.volume_error_before_correction_percent) < 3.0
+        assert res.min_angle_deg > 5.0 and res.faces < 40000
+
+
+@pytest.mark.parametrize("method", ["smooth", "slabs"])
+def test_hollow_cylinder_even_odd_uneven_spacing_and_two_per_plane(method):
     outer = trimesh.creation.cylinder(radius=15.0, height=30.0, sections=96)
     inner = trimesh.creation.cylinder(radius=7.0, height=40.0, sections=96)
     tube = trimesh.boolean.difference([outer, inner], engine="manifold")
@@ -62,27 +78,91 @@ def test_hollow_cylinder_even_odd_uneven_spacing_and_two_per_plane():
     offsets = np.concatenate([np.arange(-14.5, -5, 1.0), np.arange(-4.5, 5, 2.5), np.arange(5.5, 15, 1.5)])
     planes = slice_mesh(both, offsets_mm=offsets)
     assert max(len(p.polygons_mm) for p in planes) == 3  # outer, hole, box
-    res = contours_to_mesh([q for p in planes for q in p.polygons_mm], name="tube")
+    res = contours_to_mesh([q for p in planes for q in p.polygons_mm], name="tube", method=method)
     true = np.pi * (15**2 - 7**2) * 30.0 + 8 * 8 * 20
-    assert res.bodies == 2 and res.mesh.is_watertight and res.mesh.is_winding_consistent and res.mesh.volume > 0
-    assert abs(res.volume_error_percent) < 0.01
+    _check_mesh(res, bodies=2)
     assert res.contour_stack_volume_mm3 == pytest.approx(true, rel=0.03)  # the ends' slabs: uneven spacing
     assert res.thickness_min_mm == pytest.approx(1.0) and res.thickness_max_mm == pytest.approx(2.5)
     # the hole is a hole: the axis is outside the mesh, the wall inside
     assert list(res.mesh.contains([[0.0, 0.0, 0.0], [11.0, 0.0, 0.0]])) == [False, True]
 
 
-def test_oblique_planes_fitted_normal_and_speed(gyn1):
+@pytest.mark.parametrize("method", ["smooth", "slabs"])
+def test_gap_in_the_stack_closes_both_sides(method):
+    box = trimesh.creation.box((20.0, 12.0, 30.0))
+    offsets = np.concatenate([np.arange(-14.5, -2, 1.0), np.arange(4.5, 15, 1.0)])  # a 7 mm gap, 1 mm spacing
+    # slabs 1 mm thick on 13 + 11 planes: the box from -15 to -2 and from 4 to 15
+    res = contours_to_mesh(_contours(box, offsets_mm=offsets), name="box", method=method)
+    assert res.gaps == 1 and "gap" in " ".join(res.notes)
+    _check_mesh(res, bodies=2)
+    assert res.contour_stack_volume_mm3 == pytest.approx(20 * 12 * 24.0)
+    assert list(res.mesh.contains([[0.0, 0.0, 1.0], [0.0, 0.0, -8.0], [0.0, 0.0, 9.0]])) == [False, True, True]
+
+
+@pytest.mark.parametrize("method", ["smooth", "slabs"])
+def test_oblique_planes_fitted_normal_and_speed(gyn1, method):
     tilt = np.array([np.sin(np.radians(25)), 0.2, np.cos(np.radians(25))])
     tilt /= np.linalg.norm(tilt)
     mesh = gyn1["implant"].copy().apply_transform(_rotation(30))
     cs = [np.round(c, 2) for c in _contours(mesh, normal=tilt, spacing_mm=0.5)]  # DICOM keeps 0.01 mm
     assert len(cs) > 140
-    res = contours_to_mesh(cs, name="implant")
+    res = contours_to_mesh(cs, name="implant", method=method)
     assert abs(res.normal @ tilt) == pytest.approx(1.0, abs=1e-6)
-    assert abs(res.volume_error_percent) < 0.01 and res.bodies == 1
+    _check_mesh(res)
     assert res.mesh_volume_mm3 == pytest.approx(mesh.volume, rel=0.005)
     assert res.seconds < 10.0
+
+
+@pytest.fixture(scope="module")
+def oblique_gyn1(gyn1):
+    """gyn1's implant and targets rotated 20 deg, contoured on planes tilted 25 deg, 2.5 mm apart, and rebuilt
+    both ways."""
+    rot = _rotation(20.0)
+    tilt = (np.sin(np.radians(25)), 0.0, np.cos(np.radians(25)))
+    true = {k: gyn1[k].copy().apply_transform(rot) for k in ("implant", "side_tumor", "top_tumor")}
+    built = {method: {k: contours_to_mesh(_contours(m, normal=tilt, spacing_mm=2.5), name=k, method=method)
+                      for k, m in true.items()} for method in ("smooth", "slabs")}
+    return true, built
+
+
+def _against_truth(mesh: trimesh.Trimesh, true: trimesh.Trimesh, n: int = 3000):
+    """At points spread evenly over ``mesh``: the angle (deg) between its face normal and the true surface's at
+    the nearest point, and the distance (mm) to the true surface."""
+    pts, face = trimesh.sample.sample_surface(mesh, n, seed=0)
+    _, dist, tri = trimesh.proximity.closest_point(true, pts)
+    cos = np.einsum("ij,ij->i", mesh.face_normals[face], true.face_normals[tri])
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))), dist
+
+
+def test_smooth_surface_follows_the_true_normals(oblique_gyn1):
+    true, built = oblique_gyn1
+    for name, t in true.items():
+        smooth, slabs = built["smooth"][name], built["slabs"][name]
+        _check_mesh(smooth)
+        _check_mesh(slabs)
+        ang_smooth, dist_smooth = _against_truth(smooth.mesh, t)
+        ang_slabs, dist_slabs = _against_truth(slabs.mesh, t)
+        # measured (median deg): smooth 1.6-3.1, staircase 22-32; distance (median mm): 0.02-0.04 and 0.14-0.26,
+        # 95th percentile 0.2-0.64 (the end caps: the stack's own error) and 0.72-0.88
+        assert np.median(ang_smooth) < 5.0, name
+        assert np.median(ang_slabs) > 15.0, name
+        assert np.median(dist_smooth) < 0.1, name
+        assert np.percentile(dist_smooth, 95) < np.percentile(dist_slabs, 95), name
+
+
+def test_smooth_implant_sees_the_targets_as_the_true_one_does(oblique_gyn1):
+    """The seed marks the implant faces whose normal ray meets a target: the staircase's faces, looking along
+    or across the slice normal, mark the wrong area (measured: +71 % toward the top tumour); the smooth
+    surface's within 10 % of the true implant's."""
+    true, built = oblique_gyn1
+    for target in ("top_tumor", "side_tumor"):
+        area = {}
+        for which, meshes in (("true", true), ("smooth", {k: r.mesh for k, r in built["smooth"].items()}),
+                              ("slabs", {k: r.mesh for k, r in built["slabs"].items()})):
+            imp = meshes["implant"]
+            area[which] = float(imp.area_faces[mark_faces(imp, [meshes[target]], 30.0)].sum())
+        err = {k: abs(area[k] / area["true"] - 1.0) for k in ("smooth", "slabs")}
+        assert area["true"] > 100.0 and err["smooth"] < 0.10 and err["smooth"] < err["slabs"], (target, area)
 
 
 def test_contours_not_on_parallel_planes_are_refused():
@@ -115,11 +195,14 @@ def test_axial_import_volumes_entry_tandem_and_dicom_block(axial):
     recs = {r.name: r for r in res.structures}
     assert set(recs) == {"implant", "side_tumor", "top_tumor", "bladder", "rectum"}
     for r in recs.values():
-        assert abs(r.volume_error_percent) < 3.0 and r.bodies == 1 and r.planes >= 8
+        assert abs(r.volume_error_percent) < 0.05 and r.bodies == 1 and r.planes >= 8
+        assert abs(r.volume_error_before_correction_percent) < 3.0 and r.method == "smooth"
+        assert r.min_angle_deg > 5.0 and r.faces < 40000
         assert r.contours >= r.planes and r.slab_thickness_median_mm == pytest.approx(2.5)
         m = trimesh.load(out / r.file, force="mesh")
         assert m.is_watertight and m.is_winding_consistent and m.volume > 0
-    # default entry: gyn1's base z = 0, outward -z, away from the targets; no staircase on axial planes
+    # default entry: gyn1's base z = 0, outward -z, away from the targets; the smooth surface keeps the end cap
+    # of axial planes exactly flat (nothing to trim)
     assert np.allclose(res.entry_center_mm, (0, 0, 0), atol=0.5)
     assert np.allclose(res.entry_normal, (0, 0, -1), atol=1e-6)
     assert res.entry_radius_mm == pytest.approx(12.0) and res.base_trim_removed_mm3 == 0.0
@@ -149,23 +232,52 @@ def test_axial_import_solves(axial):
     assert plan["status"] == "ok", plan.get("failures")
 
 
-def test_oblique_rotated_import_trims_the_staircase(tmp_path, gyn1):
+@pytest.mark.parametrize("surface", ["smooth", "slabs"])
+def test_oblique_rotated_import_trims_the_base_flat(tmp_path, gyn1, surface):
     rot = _rotation(20.0)
     meshes = {k: gyn1[k].copy().apply_transform(rot) for k in ("implant", "side_tumor", "top_tumor")}
     tilt = (np.sin(np.radians(25)), 0.0, np.cos(np.radians(25)))  # planes oblique to the rotated base too
     rs = write_rtstruct(tmp_path / "RS.dcm", meshes, normal=tilt, spacing_mm=2.5)
     out = tmp_path / "case"
     out.mkdir()
-    res = import_structure_set(rs, out, targets=[("side_tumor", 7.0), ("top_tumor", 7.0)], implant_roi="IMPLANT")
+    res = import_structure_set(rs, out, targets=[("side_tumor", 7.0), ("top_tumor", 7.0)], implant_roi="IMPLANT",
+                               surface=surface)
     base_n = rot[:3, :3] @ np.array([0.0, 0.0, -1.0])
     assert np.degrees(np.arccos(np.clip(np.dot(res.entry_normal, base_n), -1, 1))) < 0.5
     assert np.linalg.norm(np.asarray(res.entry_center_mm) - rot[:3, 3]) < 3.0  # near the rotated origin
-    assert "staircase" in res.entry_how and 0 < res.base_trim_removed_percent < 5.0
+    how = "trimmed flat just inside its base" if surface == "smooth" else "the base was a staircase"
+    assert how in res.entry_how and 0 < res.base_trim_removed_percent < 5.0
     imp = next(r for r in res.structures if r.name == "implant")
+    assert imp.method == surface
     assert abs(imp.written_volume_mm3 / imp.contour_stack_volume_mm3 - 1) < 0.05
     assert abs(imp.volume_error_percent) < 3.0
     case = load_case(res.case_path)
     assert case.entry.radius_mm >= 8.0
+    # the entry disc lies in one exactly flat face of the written implant
+    e = case.entry
+    mesh = case.implant.to_trimesh()
+    u = np.cross(e.normal, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    w = np.cross(e.normal, u)
+    phi = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    rim = e.center_mm + e.radius_mm * (np.outer(np.cos(phi), u) + np.outer(np.sin(phi), w))
+    _, dist, tri = trimesh.proximity.closest_point(mesh, np.vstack([rim, e.center_mm]))
+    assert dist.max() < 1e-6 and np.all(mesh.face_normals[tri] @ e.normal > 1 - 1e-9)
+
+
+def test_smooth_tissue_overlapping_the_implant_is_clipped(tmp_path, gyn1):
+    meshes = {"implant": gyn1["implant"], "side_tumor": gyn1["side_tumor"].copy().apply_translation((-1.2, 0, 0))}
+    rs = write_rtstruct(tmp_path / "RS.dcm", meshes, spacing_mm=2.5)  # the tumour pushed into the +x wall
+    out = tmp_path / "case"
+    out.mkdir()
+    res = import_structure_set(rs, out, targets=[("side_tumor", 7.0)], implant_roi="implant")
+    assert any("side_tumor overlapped the implant" in n and "clipped" in n for n in res.notes)
+    rec = next(r for r in res.structures if r.name == "side_tumor")
+    assert rec.method == "smooth" and 0 < rec.mesh_volume_mm3 - rec.written_volume_mm3 < 0.05 * rec.mesh_volume_mm3
+    case = load_case(res.case_path)
+    inter = trimesh.boolean.intersection([case.targets[0].mesh.to_trimesh(), case.implant.to_trimesh()],
+                                         engine="manifold")
+    assert inter.volume < 1e-3
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -212,6 +324,10 @@ def test_mixed_frames_of_reference(tmp_path, small):
     assert "'side_tumor' on" in msg and "'implant' on" in msg
 
 
+def test_unknown_surface_method(tmp_path, small):
+    _bad(tmp_path, small, "surface: expected one of smooth, slabs", surface="spline")
+
+
 def test_missing_roi_lists_the_rois(tmp_path, small):
     _bad(tmp_path, small, "'HR-CTV': no such ROI .*'implant', 'side_tumor'", targets=[("HR-CTV", 7.0)])
 
@@ -226,8 +342,9 @@ def test_clinical_structure_set_contours_to_meshes():
         closed = [c.points_mm for c in roi.contours if c.geometric_type == "CLOSED_PLANAR"]
         if len(closed) < 2:
             continue
-        res = contours_to_mesh(closed, name=roi.name)
-        assert abs(res.volume_error_percent) < 3.0, roi.name
-        assert res.mesh.is_watertight and res.mesh.volume > 0
+        for method in ("smooth", "slabs"):
+            res = contours_to_mesh(closed, name=roi.name, method=method)
+            assert abs(res.volume_error_percent) < 3.0, roi.name
+            assert res.mesh.is_watertight and res.mesh.volume > 0
         done += 1
     assert done > 0

@@ -1,14 +1,17 @@
-"""CLOSED_PLANAR contours -> one closed, outward-oriented triangle mesh per ROI (manifold3d).
+"""CLOSED_PLANAR contours -> one closed, outward-oriented triangle mesh per ROI.
 
-Each plane's contours are read by the even-odd rule (holes, several contours per plane) into a
-``CrossSection``, extruded into a slab that reaches halfway to the neighbouring planes (the end planes, and the
-planes next to a gap in the stack, reach as far on their open side as on the other), placed in patient
-coordinates, and all slabs are united at once (``Manifold.batch_boolean``). Neighbouring slabs overlap by
-``overlap_mm`` (1e-4 mm) so that slabs which exactly touch merge into one body. The planes may have any
-orientation: the normal is fitted to the contours (Newell's method) or given (a CT's ImageOrientationPatient).
+The planes may have any orientation: the normal is fitted to the contours (Newell's method) or given (a CT's
+ImageOrientationPatient). Each plane's contours are read by the even-odd rule (holes, several contours per plane)
+into a manifold3d ``CrossSection``; each plane stands for a slab that reaches halfway to the neighbouring planes
+(the end planes, and the planes next to a gap in the stack, reach as far on their open side as on the other).
+The contour-stack volume is sum(area x slab thickness). Two reconstructions:
 
-The contour-stack volume is sum(area x slab thickness); the mesh reproduces it up to the overlaps (measured:
-well below 0.01 %)."""
+- ``method="smooth"`` (the default): shape-based interpolation between the planes (:mod:`.surface`), a smooth
+  surface whose normals follow the anatomy, its volume restored to the contour stack's (measured on the gyn1
+  phantom: within 0.01 %; 0.1-0.6 % before the correction);
+- ``method="slabs"``: the slabs themselves, extruded and united at once (``Manifold.batch_boolean``; neighbouring
+  slabs overlap by ``overlap_mm``, 1e-4 mm, so that slabs which exactly touch merge into one body): a staircase
+  that reproduces the contour-stack volume up to the overlaps (well below 0.01 %), with needle triangles."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -18,9 +21,10 @@ import manifold3d
 import numpy as np
 import trimesh
 
-from ..geometry.meshes import from_manifold
+from ..geometry.meshes import body_count, from_manifold, min_triangle_angle_deg
 from ..geometry.vectors import perpendicular
 from ..status import CaseError
+from .surface import reconstruct
 
 #: contours whose points spread further than this along the plane normal are not planar (mm)
 PLANARITY_TOLERANCE_MM = 0.1
@@ -31,6 +35,10 @@ SAME_PLANE_TOLERANCE_MM = 0.05
 GAP_FACTOR = 2.5
 #: neighbouring slabs overlap by this (mm) so that exactly touching slabs merge
 SLAB_OVERLAP_MM = 1e-4
+#: the reconstructions: shape-based interpolation (smooth) and the slab stack
+METHODS = ("smooth", "slabs")
+#: a smooth surface further than this from the contour-stack volume before its volume is restored gets a note (%)
+SMOOTH_NOTE_PERCENT = 3.0
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,11 @@ class StackMesh:
     bodies: int
     seconds: float
     notes: tuple[str, ...] = ()
+    method: str = "slabs"
+    volume_error_before_correction_percent: float | None = None  # smooth: before the volume correction
+    grid_mm: float | None = None  # smooth: its grid spacing
+    faces: int = 0
+    min_angle_deg: float | None = None  # smallest triangle angle
 
     @property
     def slab_thickness_mm(self) -> np.ndarray:  # pragma: no cover - convenience
@@ -79,14 +92,15 @@ def fit_normal(contours: Sequence[np.ndarray]) -> np.ndarray:
     return n if n[np.argmax(np.abs(n))] > 0 else -n
 
 
-def _thickness(offsets: np.ndarray, default_mm: float | None, label: str) -> tuple[np.ndarray, np.ndarray, int]:
-    """Per plane, how far its slab reaches below and above it (mm), and the number of gaps."""
+def _thickness(offsets: np.ndarray, default_mm: float | None, label: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per plane, how far its slab reaches below and above it (mm), and per pair of neighbouring planes whether
+    a gap lies between them."""
     k = len(offsets)
     if k == 1:
         if default_mm is None:
             raise CaseError(f"{label}: all contours lie on one plane; its slice thickness is unknown (give the CT "
                             "series, --ct)")
-        return np.array([default_mm / 2]), np.array([default_mm / 2]), 0
+        return np.array([default_mm / 2]), np.array([default_mm / 2]), np.zeros(0, dtype=bool)
     g = np.diff(offsets)
     left = np.concatenate([[np.inf], g[:-1]])  # the gap before each gap
     right = np.concatenate([g[1:], [np.inf]])
@@ -104,18 +118,23 @@ def _thickness(offsets: np.ndarray, default_mm: float | None, label: str) -> tup
         fill = float(np.median(regular)) / 2 if len(regular) else (default_mm or float(np.median(g))) / 2
         below = np.where(np.isnan(below), fill, below)
         above = np.where(np.isnan(above), fill, above)
-    return below, above, int(gap.sum())
+    return below, above, gap
 
 
 def contours_to_mesh(contours: Sequence[np.ndarray], *, normal=None, name: str = "ROI",
-                     default_thickness_mm: float | None = None, overlap_mm: float = SLAB_OVERLAP_MM) -> StackMesh:
+                     default_thickness_mm: float | None = None, overlap_mm: float = SLAB_OVERLAP_MM,
+                     method: str = "smooth", grid_mm: float | None = None) -> StackMesh:
     """One closed mesh from CLOSED_PLANAR contours ``(k_i, 3)`` (patient mm). ``normal``: the planes' normal
-    (e.g. from the CT's ImageOrientationPatient); default: fitted to the contours. CaseError (one line, naming
-    ``name``) for contours that are not on parallel planes."""
+    (e.g. from the CT's ImageOrientationPatient); default: fitted to the contours. ``method``: ``"smooth"``
+    (shape-based interpolation, :mod:`.surface`; its volume restored to the contour stack's) or ``"slabs"`` (the
+    exact slab stack). ``grid_mm``: the smooth surface's grid (default: chosen per structure). CaseError (one
+    line, naming ``name``) for contours that are not on parallel planes."""
     import time
 
     t0 = time.perf_counter()
     label = f"ROI {name!r}"
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(METHODS)}, got {method!r}")
     contours = [np.asarray(c, dtype=float).reshape(-1, 3) for c in contours]
     notes: list[str] = []
     small = [c for c in contours if len(c) < 3]
@@ -149,36 +168,47 @@ def contours_to_mesh(contours: Sequence[np.ndarray], *, normal=None, name: str =
         else:
             planes.append([int(i)])
             plane_offsets.append(float(offset_of[i]))
-    offsets = np.array([offset_of[p].mean() for p in planes])
-    below, above, gaps = _thickness(offsets, default_thickness_mm, label)
-    if gaps:
-        notes.append(f"{name}: {gaps} gap(s) in the contour stack (a plane spacing over {GAP_FACTOR:g} x its "
-                     "neighbours'): the slabs do not reach into them")
-
-    slabs = []
-    areas = np.zeros(len(planes))
-    for k, members in enumerate(planes):
-        polys = [np.ascontiguousarray((contours[i] @ frame)[:, :2]) for i in members]
-        cs = manifold3d.CrossSection.even_odd(polys)
-        areas[k] = cs.area()
-        if cs.is_empty() or areas[k] <= 0:
-            continue
-        h = below[k] + above[k] + 2 * overlap_mm
-        slab = cs.extrude(h)
-        shift = np.zeros(3)
-        shift[2] = offsets[k] - below[k] - overlap_mm
-        slabs.append(slab.translate(shift))
-    empty = int(np.sum(areas <= 0))
+    polys = [[np.ascontiguousarray((contours[i] @ frame)[:, :2]) for i in members] for members in planes]
+    sections = [manifold3d.CrossSection.even_odd(p) for p in polys]
+    areas = np.array([0.0 if cs.is_empty() else cs.area() for cs in sections])
+    keep = areas > 0
+    empty = int(np.sum(~keep))
     if empty:
         notes.append(f"{name}: {empty} plane(s) whose contours enclose no area (even-odd) ignored")
-    if not slabs:
+    if not keep.any():
         raise CaseError(f"{label}: its contours enclose no area")
-    union = manifold3d.Manifold.batch_boolean(slabs, manifold3d.OpType.Add)
-    union = union.transform(np.column_stack([frame, np.zeros(3)]))
-    bodies = len(union.decompose())
-    mesh = from_manifold(union)
+    offsets = np.array([offset_of[p].mean() for p in planes])[keep]
+    polys = [p for p, k in zip(polys, keep) if k]
+    sections = [cs for cs, k in zip(sections, keep) if k]
+    areas = areas[keep]
+    below, above, gap = _thickness(offsets, default_thickness_mm, label)
+    gaps = int(gap.sum())
+    if gaps:
+        notes.append(f"{name}: {gaps} gap(s) in the contour stack (a plane spacing over {GAP_FACTOR:g} x its "
+                     "neighbours'): the surface does not reach into them")
     thickness = below + above
     stack = float(np.sum(areas * thickness))
+    to_patient = np.eye(4)
+    to_patient[:3, :3] = frame
+    before, grid = None, None
+    if method == "slabs":
+        slabs = []
+        for k, cs in enumerate(sections):
+            slab = cs.extrude(below[k] + above[k] + 2 * overlap_mm)
+            slabs.append(slab.translate([0.0, 0.0, offsets[k] - below[k] - overlap_mm]))
+        union = manifold3d.Manifold.batch_boolean(slabs, manifold3d.OpType.Add)
+        union = union.transform(np.column_stack([frame, np.zeros(3)]))
+        bodies = len(union.decompose())
+        mesh = from_manifold(union)
+    else:
+        surf = reconstruct(polys, offsets, below, above, gap, target_volume_mm3=stack, grid_mm=grid_mm)
+        mesh = surf.mesh.apply_transform(to_patient)
+        bodies = body_count(mesh)
+        before, grid = 100.0 * (surf.volume_before_correction_mm3 - stack) / stack, surf.grid_mm
+        if abs(before) > SMOOTH_NOTE_PERCENT:
+            notes.append(f"{name}: the smooth surface held {before:+.1f} % of the contour stack's volume before its "
+                         "volume was restored (contours that move about as far as their width from plane to "
+                         "plane); its shape between the planes is approximate")
     vol = float(mesh.volume)
     if not (mesh.is_watertight and mesh.is_winding_consistent and vol > 0):
         raise CaseError(f"{label}: the mesh built from its contours is not closed and outward oriented")
@@ -187,4 +217,6 @@ def contours_to_mesh(contours: Sequence[np.ndarray], *, normal=None, name: str =
                      thickness_median_mm=float(np.median(thickness)), thickness_max_mm=float(thickness.max()),
                      gaps=gaps, contour_stack_volume_mm3=stack, mesh_volume_mm3=vol,
                      volume_error_percent=100.0 * (vol - stack) / stack, bodies=bodies,
-                     seconds=time.perf_counter() - t0, notes=tuple(notes))
+                     seconds=time.perf_counter() - t0, notes=tuple(notes), method=method,
+                     volume_error_before_correction_percent=before, grid_mm=grid, faces=len(mesh.faces),
+                     min_angle_deg=min_triangle_angle_deg(mesh.vertices, mesh.faces))

@@ -2,11 +2,14 @@
 structure, import.json), everything in the structure set's patient coordinates (no hidden transform).
 
 Steps: read the structure set (:mod:`.rtstruct_read`); one closed mesh per ROI from its CLOSED_PLANAR contours
-(:mod:`.contour_mesh`; plane normal from the CT's ImageOrientationPatient when ``ct_dir`` is given); the entry
-zone (given, or the flat face on the side away from the targets; a staircase base from contours oblique to it
-is trimmed flat first); the tandem from a line ROI; thin overlaps of tissue with the implant clipped as loading
+(:mod:`.contour_mesh`: by default a smooth surface, :mod:`.surface`, or the slab stack; plane normal from the
+CT's ImageOrientationPatient when ``ct_dir`` is given); the entry zone (given, or the flat face on the side away
+from the targets; a smooth implant is trimmed just inside that side, which makes it exactly flat, and a slab
+stack's staircase base from contours oblique to it is trimmed flat); the tandem from a line ROI; thin overlaps of tissue with the implant clipped as loading
 does (:func:`jointopt.contours._contours`); the case written and loaded back with :func:`jointopt.case.load_case`."""
 from __future__ import annotations
+
+from collections.abc import Mapping
 
 import json
 import re
@@ -25,7 +28,7 @@ from ..geometry.meshes import from_manifold, to_manifold
 from ..records import MeshData, Structure
 from ..status import CaseError
 from .common import PATIENT_ATTRIBUTES, STUDY_ATTRIBUTES, sanitize
-from .contour_mesh import StackMesh, contours_to_mesh
+from .contour_mesh import METHODS, StackMesh, contours_to_mesh
 from .rtstruct_read import CLOSED_PLANAR, Roi, StructureSet, read_structure_set
 
 #: the default entry disc's radius: the largest that fits in the face, less this margin, at most ENTRY_MAX_RADIUS_MM
@@ -39,6 +42,16 @@ ENTRY_CONE_DEG = 60.0
 STAIRCASE_ANGLE_DEG = 1.0
 #: the cut lies this much deeper than the staircase's steps (mm)
 TRIM_EXTRA_MM = 0.05
+#: a smooth implant's flat side: the faces facing the entry within this of the outermost one (mm)
+BASE_BAND_MM = 2.0
+#: ... and its plane refitted to the faces within this angle (deg) and these distances (mm) of the previous
+#: fit, while they keep this fraction of the side's area
+BASE_FIT_ANGLE_DEG = 1.0
+BASE_FIT_TOLERANCES_MM = (0.05, 0.01, 0.002)
+BASE_FIT_MIN_AREA = 0.25
+#: before a smooth implant is trimmed, its vertices are moved at least this fraction of its median edge length
+#: off the cut plane
+TRIM_CLEARANCE = 0.2
 #: the implant after trimming must keep its contour-stack volume within this
 TRIM_MAX_PERCENT = 5.0
 #: an imported mesh must reproduce its contour stack within this
@@ -65,6 +78,11 @@ class StructureRecord:
     seconds: float
     written_volume_mm3: float  # after base trimming (implant) or clipping (tissue)
     plane_normal: tuple[float, float, float] | None
+    method: str | None = None  # smooth | slabs (None: the implant came as a mesh)
+    volume_error_before_correction_percent: float | None = None  # smooth: before its volume was restored
+    grid_mm: float | None = None  # smooth: the reconstruction's grid spacing
+    faces: int = 0  # as built from the contours
+    min_angle_deg: float | None = None  # smallest triangle angle, as built
 
 
 @dataclass(frozen=True)
@@ -248,10 +266,64 @@ class EntryChoice:
     removed_mm3: float
 
 
+def _base_plane(mesh: trimesh.Trimesh, b: np.ndarray) -> tuple[np.ndarray, float, bool]:
+    """The plane of a smooth surface's flat side facing ``b``: the faces whose normals lie within
+    FACET_ANGLE_DEG of ``b`` and within BASE_BAND_MM of the outermost such face, fitted (area-weighted least
+    squares) -> (unit outward normal, the lowest height of their corners along it, whether the side is already
+    exactly flat and outermost: the faces of the last fit in one plane within 1e-6 mm, nothing beyond it)."""
+    cos = np.cos(np.radians(FACET_ANGLE_DEG))
+    fn = np.asarray(mesh.face_normals)
+    centres = np.asarray(mesh.triangles_center)
+    cand = np.flatnonzero(fn @ b > cos)
+    if len(cand) < 3:
+        return b, float((mesh.vertices @ b).max()), False
+    h = centres[cand] @ b
+    faces = cand[h > h.max() - BASE_BAND_MM]
+    area = np.asarray(mesh.area_faces)
+    side = faces
+    n = b
+    for tol in (*BASE_FIT_TOLERANCES_MM, None):
+        # fit; then refit to the faces that lie in the fitted plane (not the rounded rim), as long as they keep
+        # BASE_FIT_MIN_AREA of the side
+        w = area[faces]
+        c = (centres[faces] * w[:, None]).sum(axis=0) / w.sum()
+        fit = np.linalg.svd((centres[faces] - c) * np.sqrt(w)[:, None], full_matrices=False)[2][-1]
+        fit = fit if fit @ b > 0 else -fit
+        if fit @ b < cos:  # a fit far from the hull's side: keep the side's normal
+            break
+        n = fit
+        if tol is None:
+            break
+        inner = faces[(fn[faces] @ n > np.cos(np.radians(BASE_FIT_ANGLE_DEG))) & (np.abs((centres[faces] - c) @ n) < tol)]
+        if len(inner) < 3 or area[inner].sum() < BASE_FIT_MIN_AREA * area[side].sum():
+            break
+        faces = inner
+    plane = mesh.vertices[np.unique(mesh.faces[faces])] @ n
+    flat = bool(plane.max() - plane.min() < 1e-6 and (mesh.vertices @ n).max() < plane.max() + 1e-6)
+    return n, float((mesh.vertices[np.unique(mesh.faces[side])] @ n).min()), flat
+
+
+def _clear_of_plane(mesh: trimesh.Trimesh, b: np.ndarray, level_mm: float) -> trimesh.Trimesh:
+    """``mesh`` with the vertices that lie within TRIM_CLEARANCE x the median edge length of the plane
+    ``x . b = level_mm`` moved along ``b`` to that distance from it (on their side), so that the cut meets no
+    edge near its end (which would leave needle triangles)."""
+    eps = TRIM_CLEARANCE * float(np.median(mesh.edges_unique_length))
+    h = mesh.vertices @ b - level_mm
+    near = np.abs(h) < eps
+    if not near.any():
+        return mesh
+    v = np.array(mesh.vertices)
+    v[near] += (np.where(h[near] < 0, -eps, eps) - h[near])[:, None] * b
+    return trimesh.Trimesh(v, mesh.faces, process=False)
+
+
 def choose_entry(implant: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], *, stack_normal: np.ndarray | None,
-                 stack_thickness_mm: float | None, center=None, normal=None, radius_mm: float | None = None) -> EntryChoice:
+                 stack_thickness_mm: float | None, center=None, normal=None, radius_mm: float | None = None,
+                 smooth: bool = False) -> EntryChoice:
     """The entry zone (given, or the default: the flat face away from the targets) and the implant, trimmed to a
-    flat entry plane when its base is a staircase of contours oblique to it."""
+    flat entry plane when its base is a staircase of contours oblique to it, or (``smooth``: a surface
+    reconstructed from contours, :mod:`.surface`) always, just inside its flat side, which makes that side
+    exactly flat."""
     given = center is not None
     if given:
         b = _unit(normal, "--entry-normal")
@@ -269,23 +341,36 @@ def choose_entry(implant: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], *
                f"{away[1]:.3f}, {away[2]:.3f}]), its normal {np.degrees(np.arccos(np.clip(b @ away, -1, 1))):.1f} "
                "deg from it")
     staircase = stack_normal is not None and abs(float(stack_normal @ b)) < np.cos(np.radians(STAIRCASE_ANGLE_DEG))
+    smooth = bool(smooth and stack_normal is not None)
     removed = 0.0
     level = None
-    if staircase:
+    flat = False
+    if smooth and not given:
+        b, lowest, flat = _base_plane(implant, b)
+    if (smooth and not flat) or staircase:
         heights = implant.vertices @ b
         if given:
             level = float(np.asarray(center, dtype=float) @ b)
+        elif smooth:
+            level = lowest - TRIM_EXTRA_MM
         else:
             step = float(stack_thickness_mm or 0.0) * abs(float(stack_normal @ b))
             level = float(heights.max()) - step - TRIM_EXTRA_MM
+        if smooth:
+            implant = _clear_of_plane(implant, b, level)
         m = to_manifold(implant)
         trimmed = m.trim_by_plane((-b).tolist(), -level)
         if trimmed.is_empty():
             raise CaseError("implant: trimming its staircase base to the entry plane leaves nothing")
         removed = float(m.volume() - trimmed.volume())
         implant = from_manifold(trimmed)
-        how += (f"; the base was a staircase (contour planes {np.degrees(np.arccos(min(1.0, abs(stack_normal @ b)))):.1f}"
-                f" deg oblique to it), trimmed flat at {level:.3f} mm along the entry normal")
+        tilt = np.degrees(np.arccos(min(1.0, abs(float(stack_normal @ b)))))
+        if smooth:
+            how += (f"; the surface reconstructed from the contours (planes {tilt:.1f} deg to the base) trimmed "
+                    f"flat just inside its base, at {level:.3f} mm along the entry normal")
+        else:
+            how += (f"; the base was a staircase (contour planes {tilt:.1f} deg oblique to it), trimmed flat at "
+                    f"{level:.3f} mm along the entry normal")
     if given:
         return EntryChoice(np.asarray(center, dtype=float), b, float(radius_mm), how, implant, removed)
     face = _flat_face(implant, b, level)
@@ -362,10 +447,15 @@ def _write_stl(mesh: trimesh.Trimesh, path: Path) -> None:
     path.write_bytes(trimesh.exchange.stl.export_stl(mesh))
 
 
-def _stack(ss: StructureSet, roi: Roi, role: str, ct: CtSeries | None) -> StackMesh:
+def _stack(ss: StructureSet, roi: Roi, role: str, ct: CtSeries | None, method: str) -> StackMesh:
     contours = [c.points_mm for c in ss.closed_contours(roi, role)]
     return contours_to_mesh(contours, normal=None if ct is None else ct.normal, name=roi.name,
-                            default_thickness_mm=None if ct is None else ct.slice_thickness_mm)
+                            default_thickness_mm=None if ct is None else ct.slice_thickness_mm, method=method)
+
+
+def _quality(s: StackMesh) -> dict:
+    return {"method": s.method, "volume_error_before_correction_percent": s.volume_error_before_correction_percent,
+            "grid_mm": s.grid_mm, "faces": s.faces, "min_angle_deg": s.min_angle_deg}
 
 
 def _check_volume(s: StackMesh, roi: Roi, label: str) -> None:
@@ -379,9 +469,17 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
                          oars: Sequence[tuple[str, float]] = (), implant_roi: str | None = None,
                          implant_mesh: Path | None = None, tandem_roi: str | None = None, ct_dir: Path | None = None,
                          entry_center_mm=None, entry_normal=None, entry_radius_mm: float | None = None,
-                         case_name: str | None = None) -> ImportResult:
-    """Write ``out_dir``/case.yaml, one STL per structure and import.json from the structure set ``rs_path``."""
+                         case_name: str | None = None, surface: str = "smooth", dwell: Mapping | None = None,
+                         dose: Mapping | None = None) -> ImportResult:
+    """Write ``out_dir``/case.yaml, one STL per structure and import.json from the structure set ``rs_path``.
+    ``dwell`` / ``dose``: the case's ``dwell:`` and ``dose:`` blocks (e.g. the clinic's source strength and its
+    reference date, the dose optimizer); validated with the written case.
+    ``surface``: how contours become meshes, ``"smooth"`` (shape-based interpolation, the default) or
+    ``"slabs"`` (the slab stack), see :func:`.contour_mesh.contours_to_mesh`."""
     from ..case import ContoursSpec, load_case
+
+    if surface not in METHODS:
+        raise CaseError(f"surface: expected one of {', '.join(METHODS)}, got {surface!r}")
 
     rs_path, out_dir = Path(rs_path), Path(out_dir)
     if not targets:
@@ -421,7 +519,7 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
     records: list[StructureRecord] = []
     tissue: list[tuple[str, Roi, float | None, str, StackMesh]] = []
     for role, roi, gy in roles:
-        s = _stack(ss, roi, role, ct)
+        s = _stack(ss, roi, role, ct, surface)
         _check_volume(s, roi, label)
         tissue.append((role, roi, gy, safe_name(roi.name, taken, f"roi_{roi.number}"), s))
         notes.extend(s.notes)
@@ -430,7 +528,7 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
 
     implant_stack: StackMesh | None = None
     if implant_r is not None:
-        implant_stack = _stack(ss, implant_r, "implant", ct)
+        implant_stack = _stack(ss, implant_r, "implant", ct, surface)
         _check_volume(implant_stack, implant_r, label)
         notes.extend(implant_stack.notes)
         implant = implant_stack.mesh
@@ -449,13 +547,16 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
     entry = choose_entry(implant, [t[4].mesh for t in tissue if t[0] == "target"],
                          stack_normal=None if implant_stack is None else implant_stack.normal,
                          stack_thickness_mm=None if implant_stack is None else implant_stack.thickness_max_mm,
-                         center=entry_center_mm, normal=entry_normal, radius_mm=entry_radius_mm)
+                         center=entry_center_mm, normal=entry_normal, radius_mm=entry_radius_mm,
+                         smooth=implant_stack is not None and implant_stack.method == "smooth")
     implant_out = entry.implant
     ref_vol = implant_stack.contour_stack_volume_mm3 if implant_stack is not None else float(implant.volume)
     removed_pct = 100.0 * entry.removed_mm3 / ref_vol
     if entry.removed_mm3 > 0:
         trimmed_err = 100.0 * (float(implant_out.volume) - ref_vol) / ref_vol
-        notes.append(f"implant: staircase base trimmed flat for the entry zone: removed {entry.removed_mm3:.1f} mm^3 "
+        what = "base trimmed exactly flat" if implant_stack is not None and implant_stack.method == "smooth" else \
+            "staircase base trimmed flat"
+        notes.append(f"implant: {what} for the entry zone: removed {entry.removed_mm3:.1f} mm^3 "
                      f"({removed_pct:.2f} % of the contour stack); the implant is now {trimmed_err:+.2f} % from it")
         if abs(trimmed_err) > TRIM_MAX_PERCENT:
             raise CaseError(f"{label}: implant: trimming its staircase base to a flat entry plane changed its volume "
@@ -488,7 +589,8 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
         float(implant.volume), None if implant_stack is None else implant_stack.volume_error_percent,
         1 if implant_stack is None else implant_stack.bodies, 0.0 if implant_stack is None else implant_stack.seconds,
         float(implant_out.volume),
-        None if implant_stack is None else tuple(float(x) for x in implant_stack.normal)))
+        None if implant_stack is None else tuple(float(x) for x in implant_stack.normal),
+        **({"faces": len(implant.faces)} if implant_stack is None else _quality(implant_stack))))
     t_list, o_list = [], []
     for role, roi, gy, n_, s in tissue:
         fname = f"{n_}.stl"
@@ -499,7 +601,7 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
                                        s.thickness_min_mm, s.thickness_median_mm, s.thickness_max_mm,
                                        s.contour_stack_volume_mm3, s.mesh_volume_mm3, s.volume_error_percent,
                                        s.bodies, s.seconds, float(clipped[n_].volume),
-                                       tuple(float(x) for x in s.normal)))
+                                       tuple(float(x) for x in s.normal), **_quality(s)))
 
     patient, pnotes = sanitize(ss.patient, PATIENT_ATTRIBUTES, "patient")
     study, snotes = sanitize(ss.study, STUDY_ATTRIBUTES, "study")
@@ -521,6 +623,10 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
             "targets": t_list, "oars": o_list, "dicom": dicom}
     if tandem_block is not None:
         spec["tandem"] = tandem_block
+    if dwell:
+        spec["dwell"] = dict(dwell)
+    if dose:
+        spec["dose"] = dict(dose)
     case_path = out_dir / "case.yaml"
     case_path.write_text(yaml.safe_dump(spec, sort_keys=False, width=110))
     case = load_case(case_path)  # the written case must load (raises CaseError with its one line if not)
