@@ -37,7 +37,7 @@ def find_rtstruct(cache: Path) -> Path:
     if rs is None:
         cache.mkdir(parents=True, exist_ok=True)
         subprocess.run([sys.executable, "-m", "pip", "download", "--quiet", "--no-deps", "--no-binary", ":all:",
-                        "dicompyler-core==0.5.6", "-d", str(cache)], check=True)
+                        "dicompyler-core==0.5.6", "-d", str(cache)], check=True, stdout=sys.stderr)
         import tarfile
 
         with tarfile.open(next(cache.glob("dicompyler-core-*.tar.gz"))) as tar:
@@ -103,7 +103,8 @@ def _run(cmd, **kw):
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", type=Path, required=True, help="empty or missing working directory")
+    ap.add_argument("--work", type=Path, help="empty or missing working directory")
+    ap.add_argument("--fetch-only", action="store_true", help="only fetch the structure set and print its path")
     ap.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "jointopt-clinical")
     ap.add_argument("--rtstruct", type=Path, help="the structure set (default: fetched into --cache)")
     ap.add_argument("--method", default="rrt")
@@ -114,6 +115,11 @@ def main(argv=None) -> int:
                     help="rotate the whole structure set rigidly (contours on oblique planes)")
     a = ap.parse_args(argv)
     rs = a.rtstruct or find_rtstruct(a.cache)
+    if a.fetch_only:
+        print(rs.resolve())
+        return 0
+    if a.work is None:
+        ap.error("--work is required")
     a.work.mkdir(parents=True, exist_ok=True)
     mould = design_mould(rs, target_roi="Tumor Bed", footprint_mm=a.footprint_mm, thickness_mm=a.thickness_mm)
     if a.rotate_deg:

@@ -135,3 +135,16 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         group = "gyn1_compare" if "gyn1_compare" in getattr(item, "fixturenames", ()) else item.module.__name__
         item.add_marker(pytest.mark.xdist_group(group))
+
+
+@pytest.fixture(scope="session")
+def clinical_rtstruct() -> Path:
+    """A clinical RT Structure Set (dicompyler-core's anonymized example; `.ci/run` fetches it from PyPI and sets
+    JOINTOPT_CLINICAL_RTSTRUCT). Skipped where it is not set, except in CI, where it must be."""
+    path = os.environ.get("JOINTOPT_CLINICAL_RTSTRUCT")
+    if not path:
+        if os.environ.get("CI"):
+            pytest.fail("JOINTOPT_CLINICAL_RTSTRUCT is not set in CI (.ci/run fetches it)")
+        pytest.skip("JOINTOPT_CLINICAL_RTSTRUCT not set: `python scripts/clinical_mould.py --fetch-only` fetches "
+                    "a clinical RTSTRUCT and prints its path")
+    return Path(path)

@@ -6,8 +6,6 @@ ROI or attribute."""
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -332,11 +330,8 @@ def test_missing_roi_lists_the_rois(tmp_path, small):
     _bad(tmp_path, small, "'HR-CTV': no such ROI .*'implant', 'side_tumor'", targets=[("HR-CTV", 7.0)])
 
 
-@pytest.mark.skipif(not os.environ.get("JOINTOPT_CLINICAL_RTSTRUCT"),
-                    reason="JOINTOPT_CLINICAL_RTSTRUCT not set (path of a clinical RTSTRUCT, e.g. dicompyler-core's "
-                           "tests/testdata/example_data/rtss.dcm)")
-def test_clinical_structure_set_contours_to_meshes():
-    ss = read_structure_set(Path(os.environ["JOINTOPT_CLINICAL_RTSTRUCT"]))
+def test_clinical_structure_set_contours_to_meshes(clinical_rtstruct):
+    ss = read_structure_set(clinical_rtstruct)
     done = 0
     for roi in ss.rois:
         closed = [c.points_mm for c in roi.contours if c.geometric_type == "CLOSED_PLANAR"]
