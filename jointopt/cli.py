@@ -371,6 +371,67 @@ def export_dicom_cmd(plan_file: Path = typer.Argument(..., help="plan.json, or a
     console.print(f"wrote {', '.join(record['files'])} to {out} (read back and checked against the plan)", markup=False)
 
 
+def _study_progress(description: str):
+    return Progress(TextColumn(f"[bold]{description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    console=console, transient=False)
+
+
+@app.command()
+def robustness(plan_file: Path = typer.Argument(..., help="plan.json, or an output directory holding one"),
+               out: Path = typer.Option(..., "--out", help="directory for robustness.json, samples.csv, robustness.png"),
+               shift_mm: float = typer.Option(2.0, "--shift-mm", help="largest implant shift (uniform in the ball)"),
+               rotate_deg: float = typer.Option(3.0, "--rotate-deg", help="largest rotation about the implant centroid"),
+               samples: int = typer.Option(200, "--samples", help="random displacements (sample 0, the plan, is extra)"),
+               seed: int = typer.Option(0, "--seed", help="seed of the displacements"),
+               case_file: Optional[Path] = typer.Option(None, "--case", help="case YAML (default: the plan's)"),
+               scheduler: Optional[str] = typer.Option(None, "--scheduler", help="tcp://HOST:PORT of a running Dask "
+                                                                                 "scheduler (default: a LocalCluster)"),
+               workers: Optional[int] = typer.Option(None, "--workers", help="LocalCluster workers (default: one per core)"),
+               force: bool = typer.Option(False, "--force", help="replace jointopt's own files in --out")):
+    """Dose of a plan's dwell times under random rigid displacements of the implant (the anatomy fixed):
+    distributions of V100, D90 and D2cc and the share of displacements within the OAR limits, on Dask."""
+    from .report.outdir import OutputTarget, check_target, staged_output
+    from .study.cluster import cluster_client
+    from .study.robustness import load_plan, robustness as run, write_robustness
+
+    if workers is not None and workers < 1:
+        _fail(f"--workers: expected a positive integer, got {workers}")
+    try:
+        plan, case, path = load_plan(plan_file, case_file)
+        target = OutputTarget(out, "robustness", case.name, plan["method"], force)
+        check_target(target)
+        with cluster_client(scheduler, n_workers=workers) as client, _study_progress("displacements") as bar:
+            if getattr(client, "dashboard_link", None):
+                console.print(f"Dask dashboard: {client.dashboard_link}", markup=False)
+            task = bar.add_task("displacements", total=samples)
+            record = run(plan, case, shift_mm=shift_mm, rotate_deg=rotate_deg, samples=samples, seed=seed,
+                         client=client, progress=lambda k, n: bar.update(task, completed=k, total=n))
+        with staged_output(target) as stage:
+            names = write_robustness(record, Path(stage))
+    except CaseError as exc:
+        _fail(str(exc))
+    _print_robustness(record)
+    console.print(f"wrote {', '.join(names)} to {out}", markup=False)
+
+
+def _print_robustness(record: dict) -> None:
+    inp = record["inputs"]
+    t = Table(title=f"{record['plan']['case']} / {record['plan']['method']}: {inp['samples']} displacements "
+                    f"(shift <= {inp['shift_mm']:g} mm, rotation <= {inp['rotate_deg']:g} deg)")
+    for col in ("structure", "metric", "plan", "mean", "p5", "p95", "worst"):
+        t.add_column(col, justify="right")
+    rows = [("targets", m) for m in ("V100", "D90")] + [("oars", "D2cc")]
+    for kind, metric in rows:
+        for name, dist in record["distributions"][kind].items():
+            d = dist[metric]
+            t.add_row(name, metric, f"{record['plan_metrics'][kind][name][metric]:.2f}", f"{d['mean']:.2f}",
+                      f"{d['p5']:.2f}", f"{d['p95']:.2f}", f"{record['worst'][kind][name][metric]['value']:.2f}")
+    console.print(t)
+    w = record["within_limits"]
+    console.print(f"within every OAR limit: {100 * w['all']:.1f} % of displacements ("
+                  + ", ".join(f"{k} {100 * v:.1f} %" for k, v in w["per_oar"].items()) + ")", markup=False)
+
+
 def main() -> None:  # console script entry point
     try:
         app()

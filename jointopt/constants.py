@@ -164,6 +164,7 @@ GUIDE_PROXY_MM = 1.0
 #: a guide's lumen is extended this far beyond its exit so the boolean opens it cleanly (mm)
 GUIDE_EXIT_OVERSHOOT_MM = 2.0
 RNG_GUIDES = 17  # guides planned by the arc-RRT: [seed, RNG_GUIDES, channel id]
+RNG_ROBUSTNESS = 19  # robustness displacements: [seed, RNG_ROBUSTNESS, sample]
 #: needles: tissue rules checked at points this far apart (mm); candidates per target: this many exit points,
 #: each with this many directions (towards the centroid and towards points spread over the target, on a grid
 #: of this spacing)

@@ -1,0 +1,451 @@
+"""``jointopt robustness``: the dose of a plan's dwell times under rigid displacements of the implant.
+
+The implant (its channels, their dwell positions and source directions) moves rigidly; the anatomy (targets,
+OARs) and the dwell times stay fixed. Each displacement k is a rotation R_k about the volume centroid c of the
+case implant followed by a shift s_k, ``x -> R_k (x - c) + c + s_k``, as a 4x4 homogeneous matrix.
+
+Distribution (:func:`sample_displacements`): sample 0 is the identity (the plan itself). Sample k >= 1 draws
+from its own generator ``default_rng([seed, RNG_ROBUSTNESS, k])`` (so sample k does not depend on how many
+samples are drawn, nor on the chunking): a shift uniform in the ball of radius ``shift_mm`` (direction uniform
+on the sphere from a normalized standard normal 3-vector, length ``shift_mm * u**(1/3)``, u ~ U[0, 1)), and a
+rotation by an angle uniform in ``[0, rotate_deg]`` about an axis uniform on the sphere (a second normalized
+standard normal 3-vector). The same seed gives the same directions, axes and u for any ``shift_mm`` /
+``rotate_deg``, so runs with different sizes are common-random-number comparisons (the shifts scale linearly).
+
+The dose of every sample is evaluated exactly as the plan's own dose stage does
+(:func:`jointopt.dose.stage.plan_dose`): the case's dose points (:func:`jointopt.dose.points.dose_points`), the
+TG-43 matrix :func:`jointopt.dose.tg43.dose_rate_matrix` of the displaced dwells times the dwell times, and
+:func:`jointopt.dose.dvh.target_metrics` / :func:`~jointopt.dose.dvh.oar_metrics`; sample 0 therefore reproduces
+the plan's ``dose`` metrics. The samples run as Dask tasks in chunks on a given client (the dose points are
+scattered once to every worker), or in this process otherwise; the numbers are the same either way.
+
+Statistics (``distributions``, ``within_limits``, ``worst``) are over the random displacements 1..samples; the
+plan itself (sample 0) is reported apart as ``plan_metrics``.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ..constants import RNG_ROBUSTNESS
+from ..dose.dvh import oar_metrics, target_metrics
+from ..dose.points import dose_points
+from ..dose.tg43 import dose_rate_matrix
+from ..geometry import frozen
+from ..status import CaseError
+
+ROBUSTNESS_SCHEMA = "jointopt.robustness/1"
+#: samples per Dask task (a gyn1 sample costs about 0.3 s of dose matrices)
+DEFAULT_CHUNK = 8
+#: the metrics recorded per sample
+TARGET_KEYS = ("V100", "V150", "D90", "D98")
+OAR_KEYS = ("D2cc", "D1cc", "D0.1cc")
+#: the metrics whose distributions are summarized and plotted
+SUMMARY_TARGET_KEYS = ("V100", "D90")
+SUMMARY_OAR_KEYS = ("D2cc",)
+#: a metric is worse when lower (targets) or higher (OARs)
+PERCENTILES = (5, 50, 95)
+RESULT_FILES = ("robustness.json", "samples.csv", "robustness.png")
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# displacements
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Displacements:
+    """n rigid displacements: ``shifts_mm`` (n, 3), rotation ``angles_deg`` (n,) about unit ``axes`` (n, 3)
+    through ``center_mm`` (3,), and the homogeneous ``transforms`` (n, 4, 4); sample 0 is the identity."""
+
+    shifts_mm: np.ndarray
+    angles_deg: np.ndarray
+    axes: np.ndarray
+    center_mm: np.ndarray
+    transforms: np.ndarray
+
+
+def _check_sizes(shift_mm, rotate_deg) -> tuple[float, float]:
+    for name, v in (("shift_mm", shift_mm), ("rotate_deg", rotate_deg)):
+        if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
+            raise CaseError(f"{name}: expected a finite number, got {v!r}")
+    if shift_mm < 0:
+        raise CaseError(f"shift_mm: expected a number >= 0, got {shift_mm}")
+    if not 0 <= rotate_deg <= 180:
+        raise CaseError(f"rotate_deg: expected a number in [0, 180], got {rotate_deg}")
+    return float(shift_mm), float(rotate_deg)
+
+
+def _check_int(name: str, v, low: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low:
+        raise CaseError(f"{name}: expected an integer >= {low}, got {v!r}")
+    return int(v)
+
+
+def sample_displacements(n: int, *, shift_mm: float, rotate_deg: float, seed: int,
+                         center_mm=(0.0, 0.0, 0.0)) -> Displacements:
+    """``n`` rigid displacements drawn as the module docstring describes (sample 0 the identity)."""
+    from scipy.spatial.transform import Rotation
+
+    n = _check_int("samples", n, 1)
+    shift_mm, rotate_deg = _check_sizes(shift_mm, rotate_deg)
+    seed = _check_int("seed", seed, 0)
+    c = np.asarray(center_mm, dtype=float).reshape(3)
+    shifts, angles, axes = np.zeros((n, 3)), np.zeros(n), np.zeros((n, 3))
+    axes[0] = (0.0, 0.0, 1.0)
+    for k in range(1, n):
+        g = np.random.default_rng([seed, RNG_ROBUSTNESS, k])
+        v = g.standard_normal(3)
+        r = shift_mm * g.random() ** (1.0 / 3.0)
+        a = g.standard_normal(3)
+        shifts[k] = r * v / np.linalg.norm(v)
+        axes[k] = a / np.linalg.norm(a)
+        angles[k] = rotate_deg * g.random()
+    T = np.tile(np.eye(4), (n, 1, 1))
+    if n > 1:
+        R = Rotation.from_rotvec(axes[1:] * np.radians(angles[1:])[:, None]).as_matrix()
+        T[1:, :3, :3] = R
+        T[1:, :3, 3] = c - R @ c + shifts[1:]
+    return Displacements(frozen(shifts), frozen(angles), frozen(axes), frozen(c), frozen(T))
+
+
+def sample_transforms(n: int, *, shift_mm: float, rotate_deg: float, seed: int,
+                      center_mm=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """(n, 4, 4) rigid transforms (rotation about ``center_mm``, then shift); sample 0 the identity. See
+    :func:`sample_displacements` for the distribution."""
+    return sample_displacements(n, shift_mm=shift_mm, rotate_deg=rotate_deg, seed=seed,
+                                center_mm=center_mm).transforms
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the plan's dwells and the case's dose points
+# ----------------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True, slots=True)
+class Dwells:
+    """All dwells of a plan in plan order (as the dose stage stacks them): positions (n, 3) mm, unit source
+    directions (n, 3), times (n,) s."""
+
+    positions_mm: np.ndarray
+    directions: np.ndarray
+    times_s: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class DoseFrame:
+    """What a sample's dose needs besides the dwells (scattered once to every worker): per structure (the
+    dose stage's order) its name, kind, points (m_k, 3) mm, voxel volume cm^3 and prescription / D2cc limit Gy;
+    the source and its air-kerma strength."""
+
+    names: tuple[str, ...]
+    kinds: tuple[str, ...]
+    points_mm: tuple[np.ndarray, ...]
+    voxel_cm3: tuple[float, ...]
+    thresholds_gy: tuple[float, ...]
+    source: str
+    air_kerma_strength_U: float
+
+
+def plan_dwells(plan: dict) -> Dwells:
+    """The dwells of ``plan`` (plan.json dict); a plan without them is bad input (one line naming the key)."""
+    chans = plan.get("channels") if isinstance(plan, dict) else None
+    if not isinstance(chans, list) or not chans:
+        raise CaseError("plan.json: channels: expected a non-empty list of channels")
+    pos, dirs, times = [], [], []
+    for i, ch in enumerate(chans):
+        try:
+            p = np.asarray(ch["dwell_positions_mm"], dtype=float).reshape(-1, 3)
+            d = np.asarray(ch["dwell_directions"], dtype=float).reshape(-1, 3)
+        except (KeyError, TypeError, ValueError):
+            raise CaseError(f"plan.json: channels.{i}: expected dwell_positions_mm and dwell_directions as "
+                            "[[x, y, z], ...]") from None
+        t = ch.get("dwell_times_s")
+        if t is None:
+            raise CaseError(f"plan.json: channels.{i}.dwell_times_s: null (the plan has no dwell times; solve it "
+                            "with dose)")
+        try:
+            t = np.asarray(t, dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            raise CaseError(f"plan.json: channels.{i}.dwell_times_s: expected a list of numbers") from None
+        if len(d) != len(p) or len(t) != len(p):
+            raise CaseError(f"plan.json: channels.{i}: {len(p)} dwell positions, {len(d)} directions and "
+                            f"{len(t)} dwell times (expected equal counts)")
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(d)) and np.all(np.isfinite(t))):
+            raise CaseError(f"plan.json: channels.{i}: dwell positions, directions and times must be finite")
+        pos.append(p)
+        dirs.append(d)
+        times.append(t)
+    P, D, t = np.vstack(pos), np.vstack(dirs), np.concatenate(times)
+    if len(P) == 0:
+        raise CaseError("plan.json: channels: the plan has no dwell positions")
+    return Dwells(frozen(P), frozen(D), frozen(t))
+
+
+def dose_frame(case, plan: dict | None = None) -> DoseFrame:
+    """The case's dose points as the dose stage uses them; with ``plan``, checked against the plan's ``dose``
+    record (same source, strength, grids, structures and point counts), so a changed case is bad input."""
+    spec = case.spec.dose
+    if plan is not None:
+        dose = plan.get("dose")
+        if not isinstance(dose, dict) or not dose.get("targets"):
+            raise CaseError("plan.json: dose: missing or without target metrics (solve the plan with dose)")
+        pc = plan.get("case", {})
+        if isinstance(pc, dict) and pc.get("name") not in (None, case.name):
+            raise CaseError(f"plan.json: case.name = {pc.get('name')!r} differs from the case ({case.name!r})")
+        if dose.get("source") != case.dwell.source:
+            raise CaseError(f"plan.json: dose.source = {dose.get('source')!r} differs from the case "
+                            f"({case.dwell.source!r})")
+        if dose.get("air_kerma_strength_U") != case.dwell.air_kerma_strength_U:
+            raise CaseError(f"plan.json: dose.air_kerma_strength_U = {dose.get('air_kerma_strength_U')} differs "
+                            f"from the case ({case.dwell.air_kerma_strength_U})")
+        grid = dose.get("grid_mm") or {}
+        if grid.get("target") != spec.target_grid_mm or grid.get("oar") != spec.oar_grid_mm:
+            raise CaseError(f"plan.json: dose.grid_mm = {grid} differs from the case "
+                            f"(target {spec.target_grid_mm}, oar {spec.oar_grid_mm})")
+    dp = dose_points(case)
+    limits = {**{t.name: t.prescription_gy for t in case.targets}, **{o.name: o.d2cc_limit_gy for o in case.oars}}
+    if plan is not None:
+        counts = plan["dose"].get("points") or {}
+        for name, pts in zip(dp.names, dp.points_mm):
+            if counts.get(name) != len(pts):
+                raise CaseError(f"plan.json: dose.points.{name} = {counts.get(name)}, but the case gives {len(pts)} "
+                                "dose points (the case changed since the plan was written)")
+    return DoseFrame(dp.names, dp.kinds, dp.points_mm, dp.voxel_cm3, tuple(float(limits[n]) for n in dp.names),
+                     case.dwell.source, float(case.dwell.air_kerma_strength_U))
+
+
+def implant_center_mm(case) -> np.ndarray:
+    """The rotation centre: the volume centroid of the case implant (mm)."""
+    return np.asarray(case.implant.to_trimesh().center_mass, dtype=float)
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# one chunk of samples (runs on a worker or here)
+# ----------------------------------------------------------------------------------------------------------------
+def sample_metrics(frame: DoseFrame, dwells: Dwells, transform: np.ndarray) -> dict:
+    """Target and OAR metrics of the dwells displaced by ``transform`` (4x4), as the dose stage computes them."""
+    T = np.asarray(transform, dtype=float)
+    P, D = dwells.positions_mm, dwells.directions
+    if not np.array_equal(T, np.eye(4)):  # the identity leaves the plan's numbers untouched, bit for bit
+        R = T[:3, :3]
+        P = P @ R.T + T[:3, 3]
+        D = D @ R.T
+    t = dwells.times_s
+    targets, oars = {}, {}
+    for name, kind, pts, v, lim in zip(frame.names, frame.kinds, frame.points_mm, frame.voxel_cm3,
+                                       frame.thresholds_gy):
+        A = dose_rate_matrix(pts, P, D, source=frame.source, air_kerma_strength_U=frame.air_kerma_strength_U)
+        d = A @ t
+        if kind == "target":
+            m = target_metrics(d, v, lim)
+            targets[name] = {k: float(m[k]) for k in TARGET_KEYS}
+        else:
+            m = oar_metrics(d, v, lim)
+            oars[name] = {**{k: float(m[k]) for k in OAR_KEYS}, "within_limit": bool(m["within_limit"])}
+    return {"targets": targets, "oars": oars}
+
+
+def evaluate_chunk(frame: DoseFrame, dwells: Dwells, transforms: np.ndarray) -> list[dict]:
+    """:func:`sample_metrics` of every transform in ``transforms`` (k, 4, 4): one Dask task."""
+    return [sample_metrics(frame, dwells, T) for T in np.asarray(transforms)]
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the study
+# ----------------------------------------------------------------------------------------------------------------
+def robustness(plan: dict, case, *, shift_mm: float, rotate_deg: float, samples: int, seed: int = 0,
+               client=None, chunk: int = DEFAULT_CHUNK,
+               progress: Callable[[int, int], None] | None = None) -> dict:
+    """The robustness record of ``plan`` (a plan.json dict with dwell times, solved for ``case``) under
+    ``samples`` random rigid displacements of the implant (plus sample 0, the plan itself); see the module
+    docstring. With a ``distributed.Client`` the samples run as Dask tasks of ``chunk`` samples each (the dose
+    points scattered once); otherwise here, in the same chunks. ``progress(done, total)`` after each chunk."""
+    t0 = time.perf_counter()
+    shift_mm, rotate_deg = _check_sizes(shift_mm, rotate_deg)
+    samples = _check_int("samples", samples, 1)
+    seed = _check_int("seed", seed, 0)
+    chunk = _check_int("chunk", chunk, 1)
+    dwells = plan_dwells(plan)
+    frame = dose_frame(case, plan)
+    center = implant_center_mm(case)
+    disp = sample_displacements(samples + 1, shift_mm=shift_mm, rotate_deg=rotate_deg, seed=seed, center_mm=center)
+    t_points = time.perf_counter() - t0
+    starts = list(range(0, samples + 1, chunk))
+    parts: list[list[dict] | None] = [None] * len(starts)
+    done = 0
+    if client is None:
+        for i, s in enumerate(starts):
+            parts[i] = evaluate_chunk(frame, dwells, disp.transforms[s:s + chunk])
+            done += len(parts[i])
+            if progress:
+                progress(done, samples + 1)
+        runner = {"runner": "local"}
+    else:
+        from distributed import as_completed
+
+        frame_f, dwells_f = client.scatter([frame, dwells], broadcast=True)
+        futures = [client.submit(evaluate_chunk, frame_f, dwells_f, disp.transforms[s:s + chunk], pure=False)
+                   for s in starts]
+        index = {f.key: i for i, f in enumerate(futures)}
+        for fut in as_completed(futures):
+            i = index[fut.key]
+            parts[i] = fut.result()
+            done += len(parts[i])
+            if progress:
+                progress(done, samples + 1)
+        runner = {"runner": "dask", "workers": len(client.scheduler_info().get("workers", {}))}
+    metrics = [m for p in parts for m in p]
+    t_samples = time.perf_counter() - t0 - t_points
+    rows = [_sample_row(k, disp, m) for k, m in enumerate(metrics)]
+    record = {
+        "schema": ROBUSTNESS_SCHEMA,
+        "plan": {"case": case.name, "case_file": str(case.path), "method": plan.get("method"),
+                 "status": plan.get("status"), "seed": plan.get("seed")},
+        "inputs": {"shift_mm": shift_mm, "rotate_deg": rotate_deg, "samples": samples, "seed": seed,
+                   "center_mm": center.tolist(), "chunk": chunk, **runner,
+                   "distribution": "sample 0 = the plan; samples 1..n: shift uniform in the ball of radius "
+                                   "shift_mm, rotation about the implant's volume centroid by an angle uniform in "
+                                   "[0, rotate_deg] about an axis uniform on the sphere; rng "
+                                   f"default_rng([seed, {RNG_ROBUSTNESS}, sample])"},
+        "limits": {"targets": {n: lim for n, k, lim in zip(frame.names, frame.kinds, frame.thresholds_gy)
+                               if k == "target"},
+                   "oars": {n: lim for n, k, lim in zip(frame.names, frame.kinds, frame.thresholds_gy) if k == "oar"}},
+        "plan_metrics": metrics[0],
+        "plan_reproduced": _reproduction(plan, metrics[0]),
+        **_statistics(metrics[1:], frame),
+        "per_sample": rows,
+        "timings_s": {"dose_points": t_points, "samples": t_samples, "total": time.perf_counter() - t0},
+    }
+    return record
+
+
+def _sample_row(k: int, disp: Displacements, m: dict) -> dict:
+    return {"index": k, "shift_mm": disp.shifts_mm[k].tolist(), "shift_norm_mm": float(np.linalg.norm(disp.shifts_mm[k])),
+            "angle_deg": float(disp.angles_deg[k]), "axis": disp.axes[k].tolist(), **m,
+            "all_within_limits": all(o["within_limit"] for o in m["oars"].values())}
+
+
+def _reproduction(plan: dict, m0: dict) -> dict:
+    """The largest difference between sample 0 and the plan's own ``dose`` metrics (should be ~0)."""
+    diffs = []
+    for group, keys in (("targets", TARGET_KEYS), ("oars", OAR_KEYS)):
+        for name, vals in m0[group].items():
+            ref = plan["dose"].get(group, {}).get(name, {})
+            for k in keys:
+                if ref.get(k) is not None:
+                    diffs.append(abs(vals[k] - float(ref[k])))
+    worst = max(diffs) if diffs else None
+    return {"max_abs_difference": worst, "compared": len(diffs), "equal": worst is not None and worst <= 1e-9}
+
+
+def _dist(x: np.ndarray) -> dict:
+    p = np.percentile(x, PERCENTILES)
+    return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if len(x) > 1 else 0.0,
+            **{f"p{q}": float(v) for q, v in zip(PERCENTILES, p)}, "min": float(x.min()), "max": float(x.max())}
+
+
+def _statistics(metrics: list[dict], frame: DoseFrame) -> dict:
+    """Distributions, shares within the OAR limits and worst cases over the random displacements."""
+    if not metrics:
+        return {"distributions": {}, "within_limits": {}, "worst": {}}
+    dist: dict = {"targets": {}, "oars": {}}
+    worst: dict = {"targets": {}, "oars": {}}
+    within: dict = {"per_oar": {}}
+    for name, kind in zip(frame.names, frame.kinds):
+        group, keys = ("targets", TARGET_KEYS) if kind == "target" else ("oars", OAR_KEYS)
+        dist[group][name] = {}
+        worst[group][name] = {}
+        for k in keys:
+            x = np.array([m[group][name][k] for m in metrics])
+            dist[group][name][k] = _dist(x)
+            i = int(np.argmin(x) if kind == "target" else np.argmax(x))
+            worst[group][name][k] = {"value": float(x[i]), "sample": i + 1}
+        if kind == "oar":
+            within["per_oar"][name] = float(np.mean([m["oars"][name]["within_limit"] for m in metrics]))
+    within["all"] = float(np.mean([all(o["within_limit"] for o in m["oars"].values()) for m in metrics]))
+    return {"distributions": dist, "within_limits": within, "worst": worst}
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# files
+# ----------------------------------------------------------------------------------------------------------------
+def write_robustness(record: dict, out_dir) -> list[str]:
+    """robustness.json (the record), samples.csv (one row per sample, sample 0 the plan) and robustness.png
+    (histograms of V100 and D90 per target and D2cc per OAR over the displacements, the plan's value and the
+    prescription / limit marked) into the existing directory ``out_dir``. Returns the file names."""
+    out = Path(out_dir)
+    (out / "robustness.json").write_text(json.dumps(record, indent=1, allow_nan=False) + "\n")
+    rows = record["per_sample"]
+    tnames = list(record["plan_metrics"]["targets"])
+    onames = list(record["plan_metrics"]["oars"])
+    header = ["sample", "shift_x_mm", "shift_y_mm", "shift_z_mm", "shift_mm", "angle_deg", "axis_x", "axis_y",
+              "axis_z", *[f"{n}.{k}" for n in tnames for k in TARGET_KEYS],
+              *[f"{n}.{k}" for n in onames for k in OAR_KEYS], *[f"{n}.within_limit" for n in onames],
+              "all_within_limits"]
+    with open(out / "samples.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        for r in rows:
+            w.writerow([r["index"], *r["shift_mm"], r["shift_norm_mm"], r["angle_deg"], *r["axis"],
+                        *[r["targets"][n][k] for n in tnames for k in TARGET_KEYS],
+                        *[r["oars"][n][k] for n in onames for k in OAR_KEYS],
+                        *[int(r["oars"][n]["within_limit"]) for n in onames], int(r["all_within_limits"])])
+    _plot(record, out / "robustness.png")
+    return list(RESULT_FILES)
+
+
+def _plot(record: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = record["per_sample"][1:] or record["per_sample"]
+    panels = [("targets", n, k) for n in record["plan_metrics"]["targets"] for k in SUMMARY_TARGET_KEYS]
+    panels += [("oars", n, k) for n in record["plan_metrics"]["oars"] for k in SUMMARY_OAR_KEYS]
+    ncol = min(3, len(panels))
+    nrow = math.ceil(len(panels) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(4.2 * ncol, 3.2 * nrow), squeeze=False)
+    for ax, (group, name, key) in zip(axes.ravel(), panels):
+        x = np.array([r[group][name][key] for r in rows])
+        ax.hist(x, bins=min(30, max(5, len(x) // 5)), color="tab:blue", alpha=0.75)
+        ax.axvline(record["plan_metrics"][group][name][key], color="k", ls="--", lw=1.2, label="plan")
+        lim = record["limits"][group][name]
+        if key == "D90":
+            ax.axvline(lim, color="tab:green", lw=1.2, label=f"prescription {lim:g} Gy")
+        elif key == "D2cc":
+            ax.axvline(lim, color="tab:red", lw=1.2, label=f"limit {lim:g} Gy")
+        unit = "%" if key.startswith("V") else "Gy"
+        ax.set_xlabel(f"{name} {key} ({unit})")
+        ax.set_ylabel("samples")
+        ax.legend(fontsize=7)
+    for ax in axes.ravel()[len(panels):]:
+        ax.axis("off")
+    inp = record["inputs"]
+    fig.suptitle(f"{record['plan']['case']} / {record['plan']['method']}: {inp['samples']} displacements "
+                 f"(shift <= {inp['shift_mm']:g} mm, rotation <= {inp['rotate_deg']:g} deg); "
+                 f"all OARs within limits in {100 * record['within_limits'].get('all', float('nan')):.0f} %",
+                 fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def load_plan(plan_path, case_path=None) -> tuple[dict, object, Path]:
+    """A plan.json (or the plan.json of a directory) and its case (``case.file``, relative to the plan's
+    directory, unless ``case_path`` is given): ``(plan dict, Case, plan file)``; CaseError otherwise."""
+    from ..case import load_case
+    from ..verify_plan import PLAN_FILE, read_plan
+
+    path = Path(plan_path)
+    if path.is_dir():
+        path = path / PLAN_FILE
+    spec, raw = read_plan(path)
+    cfile = Path(case_path) if case_path is not None else Path(spec.case.file)
+    if not cfile.is_absolute() and case_path is None:
+        cfile = path.parent / cfile
+    return raw, load_case(cfile), path
