@@ -377,6 +377,51 @@ def _study_progress(description: str):
 
 
 @app.command()
+def sweep(study_file: Path = typer.Argument(..., help="study YAML: cases, grid, methods, seeds (docs/studies.md)"),
+          out: Path = typer.Option(..., "--out", help="directory: one subdirectory per task, results/ at the end"),
+          scheduler: Optional[str] = typer.Option(None, "--scheduler", help="tcp://HOST:PORT of a running Dask "
+                                                                            "scheduler (default: a LocalCluster)"),
+          workers: Optional[int] = typer.Option(None, "--workers", help="LocalCluster workers (default: one per core)"),
+          rerun: bool = typer.Option(False, "--rerun", help="plan every task again, even those with a verified plan")):
+    """Plan every (case, grid parameters, method, seed) of a study on Dask; each task's verified plan in its own
+    directory (named by a hash of its inputs), results.csv / results.parquet and plots in OUT/results/.
+    Resumable: tasks with a complete verified plan for the same inputs are skipped. Exit 3 when a task is not ok."""
+    from .study.sweep import run_sweep
+
+    if workers is not None and workers < 1:
+        _fail(f"--workers: expected a positive integer, got {workers}")
+    try:
+        with _study_progress("tasks") as bar:
+            task = bar.add_task("tasks", total=None)
+
+            def on_start(total, to_run, link):
+                bar.update(task, total=total)
+                if link:
+                    console.print(f"Dask dashboard: {link}", markup=False)
+                console.print(f"{to_run} of {total} task(s) to plan", markup=False)
+
+            def progress(done, total, row):
+                bar.update(task, completed=done, total=total,
+                           description=f"{row.get('case')} {row.get('method')}: {row.get('status')}")
+                if row.get("status") not in ("ok", None):
+                    console.print(f"task {row.get('hash')} ({row.get('case')}, {row.get('method')}): "
+                                  f"{row.get('status')} {row.get('error') or ''}", markup=False, soft_wrap=True)
+
+            result = run_sweep(study_file, out, scheduler=scheduler, n_workers=workers, progress=progress,
+                               on_start=on_start, rerun=rerun)
+    except CaseError as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        err_console.print("interrupted; run the same command again to resume (finished tasks are kept)",
+                          markup=False)
+        raise typer.Exit(130)
+    console.print(f"{result.ran} planned, {result.skipped} skipped, {result.failed} not ok; results in "
+                  f"{result.results_dir}", markup=False)
+    if result.failed:
+        raise typer.Exit(EXIT_PLAN_FAILED)
+
+
+@app.command()
 def robustness(plan_file: Path = typer.Argument(..., help="plan.json, or an output directory holding one"),
                out: Path = typer.Option(..., "--out", help="directory for robustness.json, samples.csv, robustness.png"),
                shift_mm: float = typer.Option(2.0, "--shift-mm", help="largest implant shift (uniform in the ball)"),
