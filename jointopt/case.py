@@ -393,10 +393,22 @@ def load_case(path: str | Path) -> Case:
     """Read, validate and load a case file. Raises :class:`CaseError` (one line) on any bad input."""
     path = Path(path)
     label = path.name
+    raw = read_yaml_mapping(path, "case")
+    try:
+        spec = CaseSpec.model_validate(raw)
+    except ValidationError as exc:
+        raise CaseError(f"{label}: {first_error(exc)}") from None
+    return _build(spec, path)
+
+
+def read_yaml_mapping(path: Path, what: str) -> dict:
+    """The top-level mapping of the YAML file ``path`` (a ``what`` file: "case", "study"); CaseError (one line)
+    for a directory, a missing file, invalid YAML or anything but a mapping."""
+    label = path.name
     if path.is_dir():
-        raise CaseError(f"{path}: is a directory; expected a case YAML file")
+        raise CaseError(f"{path}: is a directory; expected a {what} YAML file")
     if not path.is_file():
-        raise CaseError(f"{path}: case file not found")
+        raise CaseError(f"{path}: {what} file not found")
     try:
         raw = yaml.safe_load(path.read_text())
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
@@ -404,11 +416,7 @@ def load_case(path: str | Path) -> Case:
         raise CaseError(f"{label}: not valid YAML ({first})") from None
     if not isinstance(raw, dict):
         raise CaseError(f"{label}: expected a mapping of keys at the top level")
-    try:
-        spec = CaseSpec.model_validate(raw)
-    except ValidationError as exc:
-        raise CaseError(f"{label}: {first_error(exc)}") from None
-    return _build(spec, path)
+    return raw
 
 
 def first_error(exc: ValidationError) -> str:

@@ -24,7 +24,7 @@ from typing import Annotated, Any
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from ..case import CaseSpec, first_error
+from ..case import CaseSpec, first_error, read_yaml_mapping
 from ..pipeline import METHODS
 from ..status import CaseError
 from .task import Task, freeze, read_case_yaml, set_dotted
@@ -176,17 +176,7 @@ def load_study(path: str | Path) -> Study:
     """Read and validate a study file; :class:`CaseError` (one line naming the key) on any bad input."""
     path = Path(path)
     label = path.name
-    if path.is_dir():
-        raise CaseError(f"{path}: is a directory; expected a study YAML file")
-    if not path.is_file():
-        raise CaseError(f"{path}: study file not found")
-    try:
-        raw = yaml.safe_load(path.read_text())
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CaseError(f"{label}: not valid YAML ({first})") from None
-    if not isinstance(raw, dict):
-        raise CaseError(f"{label}: expected a mapping of keys at the top level")
+    raw = read_yaml_mapping(path, "study")
     try:
         spec = StudySpec.model_validate(raw)
     except ValidationError as exc:
