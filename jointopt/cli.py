@@ -336,7 +336,6 @@ def export_dicom_cmd(plan_file: Path = typer.Argument(..., help="plan.json, or a
     (exit 2) is not exported. The files are read back and compared with the plan before they are committed."""
     import json
 
-    from .case import load_case
     from .report.outdir import OutputTarget, check_target, staged_output
     from .verify_plan import verify_plan_file
 
@@ -352,7 +351,7 @@ def export_dicom_cmd(plan_file: Path = typer.Argument(..., help="plan.json, or a
         if plan.get("status") != "ok":
             _fail(f"{report.plan_path}: status is {plan.get('status')!r} ({'; '.join(plan.get('failures', []))}); "
                   "a failed plan is not exported")
-        case = load_case(report.case_path)
+        case = report.case
         from .report.dicom import export_dicom
         from .report.dicom.check import check_exported
 

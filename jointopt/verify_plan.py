@@ -110,6 +110,7 @@ class VerifyReport:
     checked: tuple[str, ...]
     n_channels: int
     min_clearance_mm: float | None  # least exact clearance over the channels; None when no rule check ran
+    case: object = None  # the Case the plan was checked against (export-dicom exports with it)
 
     @property
     def passed(self) -> bool:
@@ -120,12 +121,9 @@ def verify_plan_file(plan_path: str | Path, case_path: str | Path | None = None)
     """Re-check the plan at ``plan_path`` (a plan.json, or a directory holding one) against its case (the one
     named in the plan, or ``case_path``). Raises :class:`CaseError` (one line) when the plan or the case cannot
     be read; returns the violations otherwise."""
-    path, note = _resolve(Path(plan_path))
-    spec, raw = read_plan(path)
+    path, note, spec, raw, cpath, case = load_plan_and_case(plan_path, case_path)
     checked = [f"plan: {path}{note}: schema {PLAN_SCHEMA}, the keys verify reads well-formed; method {spec.method}, "
                f"{len(spec.channels)} channel(s)"]
-    cpath = Path(case_path) if case_path is not None else _case_file(spec, path)
-    case = load_case(cpath)
     checked.append(f"case: {cpath}")
     viol: list[str] = []
 
@@ -171,7 +169,7 @@ def verify_plan_file(plan_path: str | Path, case_path: str | Path | None = None)
     else:
         checked.append(f"geometric rules not applied: {spec.method} channels are applicator channels, not printed "
                        "into the implant")
-    return VerifyReport(path, cpath, tuple(viol), tuple(checked), len(spec.channels), min_clear)
+    return VerifyReport(path, cpath, tuple(viol), tuple(checked), len(spec.channels), min_clear, case)
 
 
 def read_plan(path: Path) -> tuple[PlanSpec, dict]:
@@ -192,6 +190,16 @@ def read_plan(path: Path) -> tuple[PlanSpec, dict]:
     except ValidationError as exc:
         raise CaseError(f"{label}: {first_error(exc)}") from None
     return spec, raw
+
+
+def load_plan_and_case(plan_path: str | Path, case_path: str | Path | None = None):
+    """``(plan file, note, PlanSpec, raw dict, case file, Case)`` of a plan.json or a directory holding one, and
+    its case (``case.file``, relative to the plan's directory, unless ``case_path`` is given); CaseError (one
+    line) when either cannot be read. ``verify``, ``export-dicom`` and ``robustness`` read plans through this."""
+    path, note = _resolve(Path(plan_path))
+    spec, raw = read_plan(path)
+    cpath = Path(case_path) if case_path is not None else _case_file(spec, path)
+    return path, note, spec, raw, cpath, load_case(cpath)
 
 
 def _resolve(path: Path) -> tuple[Path, str]:

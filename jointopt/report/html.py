@@ -233,6 +233,16 @@ def _structure_limits(plan: dict) -> dict[str, tuple[str, float]]:
     return out
 
 
+def _percent_panel(ax, title: str, xlabel: str, ylabel: str) -> None:
+    """The common frame of a small panel whose y axis is a percentage (DVH, coverage curve)."""
+    ax.set_ylim(0, 101)
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(xlabel, fontsize=8)
+    ax.set_ylabel(ylabel, fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(alpha=0.3)
+
+
 def dvh_figure(plan: dict) -> Figure | None:
     """One panel per structure: its cumulative DVH, the prescription / D2cc limit as a dashed line."""
     dvh = (plan.get("dose") or {}).get("dvh") or {}
@@ -254,12 +264,7 @@ def dvh_figure(plan: dict) -> Figure | None:
             ax.axvline(g, color="k", ls="--", lw=0.9, label=f"{label} {g:g} Gy")
             ax.legend(fontsize=7)
             ax.set_xlim(0, max(2.5 * g, 1e-3) if is_target else max(1.6 * g, float(x[y > 0].max(initial=g))))
-        ax.set_ylim(0, 101)
-        ax.set_title(f"{name} ({'target' if is_target else 'OAR'})", fontsize=9)
-        ax.set_xlabel("dose (Gy)", fontsize=8)
-        ax.set_ylabel("volume (%)", fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
+        _percent_panel(ax, f"{name} ({'target' if is_target else 'OAR'})", "dose (Gy)", "volume (%)")
     return fig
 
 
@@ -361,12 +366,8 @@ def coverage_figure(plan: dict, case) -> tuple[Figure | None, dict]:
             r = radii.get(str(nn))
             if r is not None:
                 ax.axvline(r, color=_CYCLE[i], ls=":", lw=0.9)
-        ax.set_ylim(0, 101)
-        ax.set_title(f"{t.name} ({len(pts)} points, {grid_mm:g} mm grid)", fontsize=9)
-        ax.set_xlabel("coverage radius delta (mm)", fontsize=8)
-        ax.set_ylabel("Q(n, delta) (%)", fontsize=8)
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
+        _percent_panel(ax, f"{t.name} ({len(pts)} points, {grid_mm:g} mm grid)", "coverage radius delta (mm)",
+                       "Q(n, delta) (%)")
         ax.legend(fontsize=7)
     return fig, facts
 

@@ -438,14 +438,7 @@ def _plot(record: dict, path: Path) -> None:
 def load_plan(plan_path, case_path=None) -> tuple[dict, object, Path]:
     """A plan.json (or the plan.json of a directory) and its case (``case.file``, relative to the plan's
     directory, unless ``case_path`` is given): ``(plan dict, Case, plan file)``; CaseError otherwise."""
-    from ..case import load_case
-    from ..verify_plan import PLAN_FILE, read_plan
+    from ..verify_plan import load_plan_and_case
 
-    path = Path(plan_path)
-    if path.is_dir():
-        path = path / PLAN_FILE
-    spec, raw = read_plan(path)
-    cfile = Path(case_path) if case_path is not None else Path(spec.case.file)
-    if not cfile.is_absolute() and case_path is None:
-        cfile = path.parent / cfile
-    return raw, load_case(cfile), path
+    path, _, _, raw, _, case = load_plan_and_case(plan_path, case_path)
+    return raw, case, path

@@ -153,25 +153,22 @@ def build_rtplan(plan: dict, case, ctx: StudyContext, roi_numbers: dict) -> tupl
     d.ReferencedStructureSetSequence = sequence([referenced(RT_STRUCTURE_SET_STORAGE, ctx.sop_uids["rtstruct"])])
     # RT Prescription
     refs = []
+
+    def dose_reference(name: str, description: str, kind: str) -> Dataset:
+        r = Dataset()
+        r.DoseReferenceNumber = len(refs) + 1
+        r.DoseReferenceUID = uid(ctx.sop_uids["rtplan"], "dose-reference", name)
+        r.DoseReferenceStructureType = "VOLUME"
+        r.DoseReferenceDescription = description[:64]
+        r.ReferencedROINumber = roi_numbers[name]
+        r.DoseReferenceType = kind
+        refs.append(r)
+        return r
+
     for t in case.targets:
-        r = Dataset()
-        r.DoseReferenceNumber = len(refs) + 1
-        r.DoseReferenceUID = uid(ctx.sop_uids["rtplan"], "dose-reference", t.name)
-        r.DoseReferenceStructureType = "VOLUME"
-        r.DoseReferenceDescription = f"{t.name} prescription"[:64]
-        r.ReferencedROINumber = roi_numbers[t.name]
-        r.DoseReferenceType = "TARGET"
-        r.TargetPrescriptionDose = ds(float(t.prescription_gy))
-        refs.append(r)
+        dose_reference(t.name, f"{t.name} prescription", "TARGET").TargetPrescriptionDose = ds(float(t.prescription_gy))
     for o in case.oars:
-        r = Dataset()
-        r.DoseReferenceNumber = len(refs) + 1
-        r.DoseReferenceUID = uid(ctx.sop_uids["rtplan"], "dose-reference", o.name)
-        r.DoseReferenceStructureType = "VOLUME"
-        r.DoseReferenceDescription = f"{o.name} D2cc limit {o.d2cc_limit_gy:g} Gy"[:64]
-        r.ReferencedROINumber = roi_numbers[o.name]
-        r.DoseReferenceType = "ORGAN_AT_RISK"
-        refs.append(r)
+        dose_reference(o.name, f"{o.name} D2cc limit {o.d2cc_limit_gy:g} Gy", "ORGAN_AT_RISK")
     d.DoseReferenceSequence = sequence(refs)
     # RT Fraction Scheme
     fg = Dataset()
