@@ -122,13 +122,6 @@ PENALTY_W_OAR_OVER = 5.0
 PENALTY_W_MODULATION = 0.05
 PENALTY_MAX_TARGET_FACTOR = 1.5
 
-#: the LP sequence's *soft start LP* (jointopt.dose.optimize.lp_sequence): weights of underdose, of dose above
-#: V150_FACTOR x prescription and of OAR dose above its limit, each per Gy relative to its threshold and per total
-#: target volume. Not the penalty LP's weights: this LP only decides which points start out hot, and the bundled
-#: cases' plans depend on exactly these numbers.
-LP_SEQUENCE_SOFT_W_UNDER = 1.0
-LP_SEQUENCE_SOFT_W_HOT = 0.5
-LP_SEQUENCE_SOFT_W_OAR = 5.0
 #: rounds of the LP sequence (``dose.lp_rounds``)
 LP_SEQUENCE_ROUNDS = 8
 

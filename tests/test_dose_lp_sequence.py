@@ -145,9 +145,9 @@ def test_an_infeasible_start_is_ignored():
     assert r.feasible and r.objective == pytest.approx(lps.solve_dose_volume_lp(p).objective)
 
 
-def test_a_failed_first_lp_is_its_linprog_status(monkeypatch):
-    # the first hard LP fails (linprog status 4, numerical difficulties): the result says SOLVER_ERROR (the
-    # status.LINPROG map), not an ad hoc string, and optimize() reports no dwell times
+def test_a_failed_first_lp_is_its_status(monkeypatch):
+    # the first hard LP fails (numerical difficulties): the result says SOLVER_ERROR, not an ad hoc string, and
+    # optimize() reports no dwell times
     p = _random_problem(2, 4)
     monkeypatch.setattr(lps, "_hard_lp", lambda *a, **k: Status.SOLVER_ERROR)
     r = lps.solve_dose_volume_lp(p)
@@ -160,11 +160,11 @@ def test_a_failed_first_lp_is_its_linprog_status(monkeypatch):
     assert plan.status is Status.SOLVER_ERROR and plan.dwell_times_s is None
 
 
-def test_hard_lp_maps_linprog_codes(monkeypatch):
-    class Res:
-        status, x = 1, None  # linprog's iteration / time limit
+def test_hard_lp_reports_the_solvers_status(monkeypatch):
+    # HiGHS stops at a limit: the hard LP returns that status (no dwell times), through the lazy LP's map
+    import jointopt.dose.optimize.lazy_lp as lazy
 
-    monkeypatch.setattr(lps, "linprog", lambda *a, **k: Res())
+    monkeypatch.setattr(lazy, "_status", lambda h: Status.TIME_LIMIT)
     p = _random_problem(3, 4)
     out = lps._hard_lp(p, np.zeros(4), [np.zeros(30, bool), np.zeros(20, bool)], 1e-5)
     assert out is Status.TIME_LIMIT

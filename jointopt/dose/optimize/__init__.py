@@ -52,7 +52,7 @@ def optimize(problem: DoseProblem, method: str, *, solver: str = "HIGHS", weight
                                     v150_max_fraction=problem.v150_max_fraction)
     lp = solve_dose_volume_lp(dvp, rounds=lp_rounds, polish=lp_polish)
     if method == "dose_volume_lp":
-        return DwellPlan(method, "HIGHS (scipy linprog)", lp.status, None if lp.failed else lp.dwell_times_s,
+        return DwellPlan(method, "HIGHS (highspy, row generation)", lp.status, None if lp.failed else lp.dwell_times_s,
                          finite_or_none(lp.objective), time.perf_counter() - t0,
                          lp.message if lp.failed else LP_SEQUENCE_NOTE, rounds=lp.rounds)
     res = optimize_dwell_times_dv(problem.targets, problem.oars, max_dwell_time_s=problem.max_dwell_time_s,

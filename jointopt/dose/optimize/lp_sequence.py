@@ -6,7 +6,12 @@ on gyn1, 9 channels, 3000 points per structure: 64 % gap after 60 s, top-tumour 
 60 % not even reached). This module finds a good feasible point with a few LPs instead, which the MILP then
 takes as its start (so the MILP can only improve on it):
 
-1. a soft LP (underdose, hot-spot excess and OAR excess penalized) says which points are likely to be hot;
+1. a cold start is t = 0. (A "soft LP" with underdose, hot-spot and OAR-excess penalties was meant to give the
+   start; its right-hand sides had the wrong sign, so its optimum was t = 0 and every plan started there. Measured
+   on gyn1 with the RRT layout: the corrected soft LP as the start gave a V100 objective of 0.9564, releasing
+   nothing in the first LP 0.9573, t = 0 0.9584; so the start is t = 0, now explicitly and without the LP.) At
+   t = 0 every dose is zero, so the first LP's released sets (step 2) are the first points in index order, which
+   the next rounds rebuild around the real hot points;
 2. each OAR's hottest points up to its allowance (2 cm^3 for D2cc) and each target's hottest points up to the
    V150 cap are released; every other OAR point must stay <= its limit and every other target point <=
    1.5 x prescription (hard);
@@ -20,7 +25,7 @@ takes as its start (so the MILP can only improve on it):
 4. The polish (``polish > 0``) then counts dose up to (1 + polish) p, keeping the covered points and the D90s.
 
 ``start`` begins the sequence from a given feasible plan (e.g. a plan on fewer dwell positions, zeros at the
-new ones) instead of the soft LP, and the result never has a lower V100 or D90 on any target than the start.
+new ones) instead of t = 0, and the result never has a lower V100 or D90 on any target than the start.
 
 The final LP's duals price a column that is not in the model (a dwell position of a candidate channel): its
 reduced cost says how much the surrogate would gain per second of dwell time there. The joint planner uses it
@@ -28,22 +33,24 @@ to pick which channel to add next (column generation over channels).
 
 All dose rates are Gy/s at the dose points; the points carry volumes (cm^3), as in
 :mod:`jointopt.dose.optimize.problem`. Statuses: FEASIBLE / INFEASIBLE (of the returned point, by :func:`evaluate`), or
-the ``status.LINPROG`` status of a first hard LP that failed (``failed``).
+the status of a first hard LP that failed (``failed``).
+
+Every LP is solved by row generation on one persistent HiGHS model (:mod:`.lazy_lp`): exactly the LP on every
+dose point, with a few hundred of its tens of thousands of rows in the model (measured on gyn1, RRT layout: the
+same plan, bit for bit, in 1.0 s instead of 17 s).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.optimize import linprog
 
 from ...constants import (DOSE_VOLUME_EPSILON_TIME, DOSE_VOLUME_TARGET_WEIGHTING, DOSE_VOLUME_THRESHOLD_MARGIN,
-                          LP_SEQUENCE_ROUNDS, LP_SEQUENCE_SOFT_W_HOT, LP_SEQUENCE_SOFT_W_OAR, LP_SEQUENCE_SOFT_W_UNDER,
-                          V150_FACTOR)
+                          LP_SEQUENCE_ROUNDS, V150_FACTOR)
 from ...geometry import frozen
-from ...status import LINPROG, Status, from_backend
+from ...status import Status
 from ..dvh import dose_at_volume
+from .lazy_lp import RowGroup, solve_lazy
 from .problem import largest_feasible_scale
 
 
@@ -160,17 +167,14 @@ def _d90(dose_gy: np.ndarray, vol: np.ndarray) -> float:
 
 def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = LP_SEQUENCE_ROUNDS,
                          epsilon_time: float = DOSE_VOLUME_EPSILON_TIME, polish: float = 0.0,
-                         start: np.ndarray | None = None,
-                         soft_weights: tuple[float, float, float] = (LP_SEQUENCE_SOFT_W_UNDER, LP_SEQUENCE_SOFT_W_HOT,
-                                                                     LP_SEQUENCE_SOFT_W_OAR)) -> DVLPResult:
+                         start: np.ndarray | None = None) -> DVLPResult:
     """Feasible dwell times for the dose-volume model by the LP sequence described in the module docstring.
 
     Once a round has a feasible point, every later LP keeps that point's covered target points covered and each
     target's D90 at least as high (the points at or above it stay at or above it), so no round lowers any
     target's V100 or D90 while the objective climbs. ``start`` (dwell times, e.g. a plan on a subset of these
-    dwell positions with zeros elsewhere) makes the sequence begin from that plan instead of the soft LP when it
-    is feasible: the result then never has a lower V100 or D90 on any target than ``start``. ``soft_weights``:
-    (underdose, hot, OAR) weights of the soft start LP. ``polish`` 0 = off (the dose stage passes
+    dwell positions with zeros elsewhere) makes the sequence begin from that plan instead of t = 0 when it
+    is feasible: the result then never has a lower V100 or D90 on any target than ``start``. ``polish`` 0 = off (the dose stage passes
     ``dose.lp_polish``)."""
     n = problem.n_dwells
     T = problem.max_dwell_time_s
@@ -184,8 +188,8 @@ def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = LP_SEQUENCE_ROUNDS
         v0 = evaluate(problem, s0)
         if v0[2]:
             best_t, best, from_start = s0, v0, True
-    t_ref = best_t if from_start else _soft_lp(problem, epsilon_time, soft_weights)
-    t_ref = t_ref if t_ref is not None else np.zeros(n)
+    # a cold start is t = 0 (see the module docstring)
+    t_ref = best_t if from_start else np.zeros(n)
     duals: dict = {}
     failure: Status | None = None
     floors = _floors(problem, best_t) if from_start else None
@@ -253,60 +257,16 @@ def _keeps(problem: DVProblem, t, val, best, floors) -> bool:
     return bool(np.all(d90_gy(problem, t) >= np.array([f for _, f in floors]) * (1 - 1e-6)))  # LP tolerance
 
 
-def _soft_lp(problem: DVProblem, epsilon_time: float, weights: tuple[float, float, float]):
-    """Penalties: underdose (volume-weighted, per target volume), 1.5 p excess, OAR excess; ``weights`` (under,
-    hot, OAR), each per Gy relative to its threshold."""
-    n = problem.n_dwells
-    T = problem.max_dwell_time_s
-    vt = sum(float(v.sum()) for v in problem.target_volumes_cm3)
-    rhs, cost = [], []
-    nv = 0
-    specs = []
-    for k, (A, vol, p) in enumerate(zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy)):
-        specs.append(("under", A, problem.point_weights(k), p))
-        if problem.v150_max_fraction is not None:
-            specs.append(("hot", A, vol / vt, problem.v150_factor * p))
-    for B, vol, lim in zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy):
-        specs.append(("oar", B, vol / vt, lim))
-    rows = []
-    for kind, A, vol, thr in specs:
-        m = A.shape[0]
-        # under: thr - A t <= e ; hot / oar: A t - thr <= e
-        sign = -1.0 if kind == "under" else 1.0
-        w = dict(zip(("under", "hot", "oar"), weights))[kind] * vol / thr
-        rows.append((sign * A, nv, m, -sign * thr))
-        cost.append(w)
-        nv += m
-    Aub = []
-    for Ablk, off, m, b in rows:
-        E = sp.csr_matrix((-np.ones(m), (np.arange(m), off + np.arange(m))), shape=(m, nv))
-        Aub.append(sp.hstack([sp.csr_matrix(Ablk), E]))
-        rhs.append(np.full(m, b))
-    c = np.concatenate([np.full(n, epsilon_time / T)] + cost)
-    res = linprog(c, A_ub=sp.vstack(Aub).tocsr(), b_ub=np.concatenate(rhs),
-                  bounds=[(0, T)] * n + [(0, None)] * nv, method="highs")
-    return res.x[:n] if res.status == 0 else None
-
-
 def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: float, escalate: float = 0.0,
              floors=None):
-    """The hard LP around the released sets of ``t_ref``. Returns ``(t, duals)``, or the failed LP's
-    :class:`Status` (``status.LINPROG``; SOLVER_ERROR if linprog reports success without a point). ``escalate > 0``
-    counts every target point's dose up to ``(1 + escalate) p`` (the polish: covered points stay covered and
-    their dose rises, which lifts D90)."""
+    """The hard LP around the released sets of ``t_ref``, by row generation from the rows near binding at
+    ``t_ref`` (:func:`.lazy_lp.solve_lazy`: the optimum of the LP on every point). Returns ``(t, duals)``, or the
+    failed LP's :class:`Status`. ``escalate > 0`` counts every target point's dose up to ``(1 + escalate) p``
+    (the polish: covered points stay covered and their dose rises, which lifts D90)."""
     n = problem.n_dwells
     T = problem.max_dwell_time_s
     mg = problem.margin
-    # surrogate variables s_j (one per target point in the objective), after the n dwell times
-    soft_sets = [np.flatnonzero((~hard | (escalate > 0)) & (vol > 0))
-                 for hard, vol in zip(hard_cover, problem.target_volumes_cm3)]
-    n_s = int(sum(x.size for x in soft_sets))
-    width = n + n_s
-
-    def rows_of(M):  # rows acting on t only
-        return sp.hstack([sp.csr_matrix(M), sp.csr_matrix((M.shape[0], n_s))])
-
-    A_rows, b_rows, groups = [], [], []
+    groups: list[RowGroup] = []
     for k, (A, p) in enumerate(zip(problem.target_rates, problem.prescription_gy)):
         hard = hard_cover[k].copy()
         floor = None
@@ -315,29 +275,18 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
             floor = (sel & ~hard) if f <= p * (1 + mg) else sel
             hard &= ~floor  # where the floor is above p it supersedes the cover row
         if hard.any():  # covered stays covered: -A t <= -p
-            A_rows.append(rows_of(-A[hard]))
-            b_rows.append(np.full(int(hard.sum()), -p * (1 + mg)))
-            groups.append(("keep", k, np.flatnonzero(hard)))
+            idx = np.flatnonzero(hard)
+            groups.append(RowGroup(("keep", k), idx, -A[idx], np.full(idx.size, -p * (1 + mg)), p))
         if floor is not None and floor.any():
-            A_rows.append(rows_of(-A[floor]))
-            b_rows.append(np.full(int(floor.sum()), -f * (1 - 1e-9)))
-            groups.append(("keep", k, np.flatnonzero(floor)))
-    c = np.zeros(width)
-    c[:n] = epsilon_time / T
-    off = n
-    for k, soft in enumerate(soft_sets):
-        A = problem.target_rates[k]
-        pk = problem.prescription_gy[k] * (1 + mg)
-        m = soft.size
-        if m == 0:
-            continue
-        # p s_j - A_j t <= 0
-        S = sp.csr_matrix((np.full(m, pk), (np.arange(m), off + np.arange(m))), shape=(m, width))
-        A_rows.append(rows_of(-A[soft]) + S)
-        b_rows.append(np.zeros(m))
-        groups.append(("cover", k, soft))
-        c[off:off + m] = -problem.point_weights(k)[soft]
-        off += m
+            idx = np.flatnonzero(floor)
+            groups.append(RowGroup(("keep", k), idx, -A[idx], np.full(idx.size, -f * (1 - 1e-9)), p))
+    for k, hard in enumerate(hard_cover):
+        vol = problem.target_volumes_cm3[k]
+        soft = np.flatnonzero((~hard | (escalate > 0)) & (vol > 0))
+        if soft.size:  # surrogate s_j: p s_j - A_j t <= 0, 0 <= s_j <= 1 + escalate, cost -w_j
+            A, pk = problem.target_rates[k], problem.prescription_gy[k] * (1 + mg)
+            groups.append(RowGroup(("cover", k), soft, -A[soft], np.zeros(soft.size), problem.prescription_gy[k],
+                                   pk, (0.0, 1.0 + escalate), -problem.point_weights(k)[soft]))
     if problem.v150_max_fraction is not None:
         for k, (A, vol, p) in enumerate(zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy)):
             h = problem.v150_factor * p * (1 - mg)
@@ -345,9 +294,7 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
             free[_hot_release(A @ t_ref, vol, h, problem.v150_max_fraction * vol.sum())] = True
             rows = np.flatnonzero(~free & (A.sum(axis=1) * T > h))
             if rows.size:
-                A_rows.append(rows_of(A[rows]))
-                b_rows.append(np.full(rows.size, h))
-                groups.append(("hot", k, rows))
+                groups.append(RowGroup(("hot", k), rows, A[rows], np.full(rows.size, h), h))
     for k, (B, vol, lim, alw) in enumerate(zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy,
                                                problem.allowance_cm3)):
         L = lim * (1 - mg)
@@ -355,25 +302,20 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
         free[_hot_release(B @ t_ref, vol, L, alw, strict=True)] = True
         rows = np.flatnonzero(~free & (B.sum(axis=1) * T > L))
         if rows.size:
-            A_rows.append(rows_of(B[rows]))
-            b_rows.append(np.full(rows.size, L))
-            groups.append(("oar", k, rows))
-    if not A_rows:
+            groups.append(RowGroup(("oar", k), rows, B[rows], np.full(rows.size, L), L))
+    if not groups:
         return np.full(n, T), {}
-    Aub = sp.vstack(A_rows).tocsr()
-    bub = np.concatenate(b_rows)
-    res = linprog(c, A_ub=Aub, b_ub=bub, bounds=[(0, T)] * n + [(0, 1 + escalate)] * n_s, method="highs")
-    if res.status != 0 or res.x is None:
+    res = solve_lazy(np.full(n, epsilon_time / T), T, groups)
+    if res.status is not Status.OPTIMAL:
         # the "keep" rows may have become infeasible through the released sets: drop them once
-        if any(g[0] == "keep" for g in groups) and escalate == 0:
+        if any(g.key[0] == "keep" for g in groups) and escalate == 0:
             return _hard_lp(problem, t_ref, [np.zeros_like(h) for h in hard_cover], epsilon_time)
-        return from_backend(LINPROG, res.status) if res.status != 0 else Status.SOLVER_ERROR
-    y = np.asarray(res.ineqlin.marginals)
-    duals, pos = {}, 0
-    for kind, k, idx in groups:
-        duals.setdefault(kind, []).append((k, idx, y[pos:pos + idx.size]))
-        pos += idx.size
-    return res.x[:n], duals
+        return res.status
+    duals: dict = {}
+    for gi, (idx, y) in res.duals.items():
+        kind, k = groups[gi].key
+        duals.setdefault(kind, []).append((k, idx, y))
+    return res.t, duals
 
 
 def reduced_costs(problem: DVProblem, result: DVLPResult, target_rates, oar_rates,
