@@ -5,7 +5,8 @@ import os
 from pathlib import Path
 
 if os.environ.get("PYTEST_XDIST_WORKER"):  # one core per worker: no oversubscription by BLAS or the dose kernel
-    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "JOINTOPT_DOSE_THREADS"):
+    for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "JOINTOPT_DOSE_THREADS",
+                 "JOINTOPT_WORKERS"):
         os.environ.setdefault(_var, "1")
 
 import numpy as np  # noqa: E402

@@ -40,6 +40,7 @@ from ..dose.optimize.lp_sequence import DVProblem, reduced_costs, solve_dose_vol
 from ..dose.points import dose_points, subsample
 from ..dose.stage import structures, v150_fraction
 from ..dose.tg43 import dose_rate_matrix
+from ..parallel import Background, fork_map
 from ..records import Layout
 from ..status import Status
 
@@ -66,11 +67,12 @@ def precheck(case, env, segments, *, seed: int) -> tuple[list, list[str]]:
                       entry_connect_attempts=case.planner.entry_connect_attempts,
                       check_spacing_mm=case.planner.check_spacing_mm)
     planner = make_planner(case, env, ChannelObstacles(), opts)
-    kept = []
-    for s in segments:
+
+    def check(s):  # (each segment its own stream: the verdicts do not depend on the workers)
         res, planned = plan_segment(planner, s, np.random.default_rng([seed, RNG_PRECHECK, s.id]))
-        if res.status.solved:
-            kept.append(planned)
+        return planned if res.status.solved else None
+
+    kept = [p for p in fork_map(check, segments) if p is not None]
     return kept, [f"pre-check: {len(kept)} of {len(segments)} candidate segments reachable from E"]
 
 
@@ -81,16 +83,24 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
     dspec = case.spec.dose
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    base = plan_layout(case, env, base_candidates.segments, seed=seed, method="optimized",
-                       reserve_segments=case.planner.reserve_segments, fixed=tuple(fixed))
-    timings["seed_layout"] = time.perf_counter() - t0
+
+    def seed_layout():  # (independent of the superset: in a second process while this one builds the superset)
+        ts = time.perf_counter()
+        lay = plan_layout(case, env, base_candidates.segments, seed=seed, method="optimized",
+                          reserve_segments=case.planner.reserve_segments, fixed=tuple(fixed))
+        return lay, time.perf_counter() - ts
+
+    background = Background(seed_layout)
     t1 = time.perf_counter()
     superset = generate_superset(case, env, base_candidates, max_candidates=sel.max_candidates, layers=sel.layers,
                                  rng=np.random.default_rng([seed, RNG_SUPERSET]))
+    timings["superset"] = time.perf_counter() - t1
+    base, timings["seed_layout"] = background.result()
+    t1 = time.perf_counter()
     n_base = len(base_candidates.segments)
     fresh = [s for s in superset if s.id >= n_base]  # the seed's own segments were tried in step 1
     cands, log = precheck(case, env, fresh, seed=seed)
-    timings["superset_precheck"] = time.perf_counter() - t1
+    timings["precheck"] = time.perf_counter() - t1
     channels = list(base.channels)
     cap = min(sel.max_channels, entry_capacity(case.entry.radius_mm, case.channel.separation_mm))
     record: dict = {"strategy": "column_generation", "seed_channels": len(channels), "candidates": len(superset),

@@ -39,7 +39,8 @@ def cluster_client(scheduler: str | None = None, *, n_workers: int | None = None
         finally:
             client.close()
         return
-    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "JOINTOPT_DOSE_THREADS": "1"}
+    env = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "JOINTOPT_DOSE_THREADS": "1",
+           "JOINTOPT_WORKERS": "1"}
     cluster = LocalCluster(n_workers=n_workers or _cores(), threads_per_worker=1, processes=True,
                            memory_limit=memory_limit, dashboard_address=dashboard_address,
                            env=env)

@@ -1,0 +1,84 @@
+"""The cores of one machine for independent pieces of one plan: forked worker processes.
+
+The planning stages hold meshes, libigl/embree structures, clearance grids and CasADi objects that do not pickle
+(or not cheaply); a forked worker inherits them. Only the task's index goes to the worker and only its result
+(small frozen records) comes back, so a result is the same whatever the number of workers, and the same as the
+serial loop's: every task must take its own random stream (never one shared across tasks).
+
+``JOINTOPT_WORKERS`` sets the number of workers (default: the CPUs available to the process, at most
+:data:`MAX_WORKERS`); 1 runs everything in-process. The test runner and the Dask workers of ``jointopt sweep``
+set it to 1 (they already run one task per core), and a daemonic process (which may not have children) runs
+serially too.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Callable, Sequence, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+MAX_WORKERS = 2
+#: the task of the pool being created; a forked worker inherits it (the pool never pickles it)
+_TASK: Callable | None = None
+
+
+def workers() -> int:
+    """How many processes may work on one plan."""
+    env = os.environ.get("JOINTOPT_WORKERS")
+    if env:
+        try:
+            return max(1, int(env))
+        except ValueError:
+            return 1
+    if mp.current_process().daemon or "fork" not in mp.get_all_start_methods():
+        return 1
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(MAX_WORKERS, n))
+
+
+def _run(i: int):
+    os.environ["JOINTOPT_WORKERS"] = "1"  # a worker does not fork again
+    return _TASK(i)  # type: ignore[misc]
+
+
+def _pool(n: int, task: Callable) -> ProcessPoolExecutor:
+    global _TASK
+    _TASK = task
+    return ProcessPoolExecutor(n, mp_context=mp.get_context("fork"))
+
+
+def fork_map(fn: Callable[[T], R], items: Sequence[T], *, n_workers: int | None = None) -> list[R]:
+    """``[fn(x) for x in items]``, spread over forked workers (in order)."""
+    items = list(items)
+    n = min(workers() if n_workers is None else n_workers, len(items))
+    if n <= 1:
+        return [fn(x) for x in items]
+    with _pool(n, lambda i: fn(items[i])) as ex:
+        return list(ex.map(_run, range(len(items))))
+
+
+class Background:
+    """``fn()`` in one forked worker while the caller goes on (``result()`` waits); in-process when there is
+    only one worker (then ``fn`` runs at ``result()``)."""
+
+    def __init__(self, fn: Callable[[], R]):
+        self._fn = fn
+        self._ex: ProcessPoolExecutor | None = None
+        self._future: Future | None = None
+        if workers() > 1:
+            self._ex = _pool(1, lambda _i: fn())
+            self._future = self._ex.submit(_run, 0)
+
+    def result(self):
+        if self._future is None:
+            return self._fn()
+        try:
+            return self._future.result()
+        finally:
+            self._ex.shutdown()
