@@ -22,9 +22,9 @@ def _random_groups(rng, n):
     p, lim = 7.0, float(rng.uniform(2.0, 6.0))
     w = rng.uniform(0.5, 1.5, m_t) / m_t
     keep = rng.choice(m_t, m_t // 4, replace=False)
-    return [RowGroup(("cover", 0), np.arange(m_t), -A, np.zeros(m_t), p, p, (0.0, 1.0), -w),
-            RowGroup(("oar", 0), np.arange(m_o), B, np.full(m_o, lim), lim),
-            RowGroup(("keep", 0), keep, -A[keep] * 0.6, np.full(keep.size, -p * 0.5), p)]
+    return [RowGroup(("cover", 0), np.arange(m_t), A, -1.0, np.zeros(m_t), p, p, (0.0, 1.0), -w),
+            RowGroup(("oar", 0), np.arange(m_o), B, 1.0, np.full(m_o, lim), lim),
+            RowGroup(("keep", 0), keep, A * 0.6, -1.0, np.full(keep.size, -p * 0.5), p)]
 
 
 def _full_lp(c_t, T, groups):
@@ -36,7 +36,7 @@ def _full_lp(c_t, T, groups):
     for g in groups:
         m = len(g.b)
         blk = sp.lil_matrix((m, n + nv))
-        blk[:, :n] = g.M
+        blk[:, :n] = g.matrix(np.arange(len(g.b)))
         if g.sigma is not None:
             blk[np.arange(m), off + np.arange(m)] = g.sigma
             cost.append(np.asarray(g.var_cost, float))
@@ -65,9 +65,10 @@ def test_row_generation_finds_the_full_lps_optimum_and_duals(seed, n):
     t = res.t
     obj = float(c_t @ t)
     for g in groups:
-        assert np.all(g.M @ t - g.b <= 1e-6 * g.scale)  # every row holds, also the ones never in the model
+        Mt = g.matrix(np.arange(len(g.b))) @ t
+        assert np.all(Mt - g.b <= 1e-6 * g.scale)  # every row holds, also the ones never in the model
         if g.sigma is not None:
-            s = np.clip((g.b - g.M @ t) / g.sigma, *g.var_bounds)
+            s = np.clip((g.b - Mt) / g.sigma, *g.var_bounds)
             obj += float(np.asarray(g.var_cost) @ s)
     assert obj == pytest.approx(ref.fun, rel=1e-7, abs=1e-9)
     # the duals (0 for rows never in the model) are an optimal dual of the full LP: y <= 0 and the Lagrangian
@@ -94,8 +95,8 @@ def test_rows_outside_the_model_still_hold_and_few_rows_enter():
     m = 5000
     A = rng.gamma(1.0, 0.05, (m, n))
     B = rng.gamma(1.0, 0.02, (m, n))
-    groups = [RowGroup(("cover", 0), np.arange(m), -A, np.zeros(m), 7.0, 7.0, (0.0, 1.0), -np.full(m, 1.0 / m)),
-              RowGroup(("oar", 0), np.arange(m), B, np.full(m, 3.0), 3.0)]
+    groups = [RowGroup(("cover", 0), np.arange(m), A, -1.0, np.zeros(m), 7.0, 7.0, (0.0, 1.0), -np.full(m, 1.0 / m)),
+              RowGroup(("oar", 0), np.arange(m), B, 1.0, np.full(m, 3.0), 3.0)]
     res = solve_lazy(np.full(n, 1e-7), 60.0, groups)
     assert res.status is Status.OPTIMAL
     assert np.all(B @ res.t <= 3.0 * (1 + 1e-7))
@@ -104,7 +105,7 @@ def test_rows_outside_the_model_still_hold_and_few_rows_enter():
 
 def test_an_infeasible_lp_is_a_status():
     # one dwell, one point that must get 100 Gy from at most 60 s x 1 Gy/s
-    g = RowGroup(("keep", 0), np.arange(1), -np.ones((1, 1)), np.array([-100.0]), 7.0, eager=True)
+    g = RowGroup(("keep", 0), np.arange(1), np.ones((1, 1)), -1.0, np.array([-100.0]), 7.0, eager=True)
     res = solve_lazy(np.zeros(1), 60.0, [g])
     assert res.status is Status.INFEASIBLE and res.t is None
 

@@ -20,6 +20,7 @@ new columns exactly as before.
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,23 +37,42 @@ MAX_PASSES = 30
 
 @dataclass(frozen=True, slots=True, eq=False)
 class RowGroup:
-    """Rows ``M t + sigma v <= b`` of one kind over one structure's points.
+    """Rows ``M t + sigma v <= b`` of one kind over one structure's points, ``M = sign * A[index]``.
 
-    key : the caller's label, e.g. ("oar", 1); index : the points' indices in their structure (m,);
-    M : (m, n) coefficients on t; b : (m,); sigma : coefficient of each row's own variable (None: no variable);
-    var_bounds : (lo, hi) of those variables; var_cost : (m,) their costs; scale : the size of b (for the
-    tolerances: e.g. the prescription); eager : all rows in the first LP.
+    key : the caller's label, e.g. ("oar", 1); index : the rows' points in the structure (m,); A : the
+    structure's (points, n) dose-rate matrix (shared, never copied whole); sign : +1 or -1; b : (m,); sigma :
+    coefficient of each row's own variable (None: no variable); var_bounds : (lo, hi) of those variables;
+    var_cost : (m,) their costs; scale : the size of b (for the tolerances: e.g. the prescription); eager : all
+    rows in the first LP.
     """
 
     key: tuple
     index: np.ndarray
-    M: np.ndarray
+    A: np.ndarray
+    sign: float
     b: np.ndarray
     scale: float
     sigma: float | None = None
     var_bounds: tuple[float, float] = (0.0, 1.0)
     var_cost: np.ndarray | None = None
     eager: bool = False
+
+    def matrix(self, rows: np.ndarray) -> np.ndarray:
+        """``M[rows]`` (a copy of those rows only)."""
+        return self.sign * self.A[self.index[rows]]
+
+    def lhs(self, t: np.ndarray, doses: dict | None = None) -> np.ndarray:
+        """``M t`` of every row. ``doses`` caches ``A @ t`` per matrix for the groups that share it (one pass)."""
+        if 4 * len(self.index) < self.A.shape[0]:  # a few rows of a large matrix (a coarse LP): just those
+            return self.sign * (self.A[self.index] @ t)
+        key = id(self.A)
+        if doses is None or key not in doses:
+            d = self.A @ t
+            if doses is not None:
+                doses[key] = d
+        else:
+            d = doses[key]
+        return self.sign * d[self.index]
 
     def assumed(self) -> np.ndarray | float:
         """The value a left-out row's variable is counted at (its cheapest bound), 0 without a variable."""
@@ -61,14 +81,12 @@ class RowGroup:
         lo, hi = self.var_bounds
         return np.where(np.asarray(self.var_cost) < 0, hi, lo)
 
-    def excess(self, t: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
-        """``M t + sigma v - b`` of ``rows`` (all: None) with the variables at their assumed values (> 0: violated
-        when left out)."""
-        M, b = (self.M, self.b) if rows is None else (self.M[rows], self.b[rows])
-        e = M @ t - b
+    def excess(self, t: np.ndarray, doses: dict | None = None) -> np.ndarray:
+        """``M t + sigma v - b`` of every row with the variables at their assumed values (> 0: violated when
+        left out)."""
+        e = self.lhs(t, doses) - self.b
         if self.sigma is not None:
-            a = self.assumed()
-            e = e + self.sigma * (a if rows is None or np.ndim(a) == 0 else a[rows])
+            e = e + self.sigma * self.assumed()
         return e
 
 
@@ -121,7 +139,7 @@ class _Model:
         if m == 0:
             return
         h, n = self.h, self.n
-        M = np.ascontiguousarray(g.M[rows], dtype=float)
+        M = np.ascontiguousarray(g.matrix(rows), dtype=float)
         if g.sigma is not None:
             lo, hi = g.var_bounds
             cols = self.n_cols + np.arange(m)
@@ -145,11 +163,13 @@ class _Model:
 IN, AT_BOUND, LINEAR = 0, 1, 2  # a row's state: in the model / left out, its variable at its cheapest bound / linear
 #: the first guess (no ``t_ref``) solves the LP on every COARSE-th row of every group
 COARSE = 8
+#: ... recursively while that coarse LP has more rows than this
+COARSE_ROWS = 4000
 
 
-def _cap(g: RowGroup, t: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """The largest value the row lets its variable take at ``t``: ``(b - M t) / sigma`` (sigma > 0)."""
-    return (g.b[rows] - g.M[rows] @ t) / g.sigma
+def _cap(g: RowGroup, t: np.ndarray, doses: dict) -> np.ndarray:
+    """The largest value each row lets its variable take at ``t``: ``(b - M t) / sigma`` (sigma > 0)."""
+    return (g.b - g.lhs(t, doses)) / g.sigma
 
 
 def _linear_ok(g: RowGroup) -> bool:
@@ -158,31 +178,31 @@ def _linear_ok(g: RowGroup) -> bool:
     return g.sigma is not None and g.sigma > 0 and g.var_cost is not None and bool(np.all(np.asarray(g.var_cost) <= 0))
 
 
-def _states(g: RowGroup, t: np.ndarray, near: float) -> np.ndarray:
+def _states(g: RowGroup, t: np.ndarray, near: float, doses: dict) -> np.ndarray:
     """Each row's starting state at the guess ``t``: IN when within ``near`` (x scale) of binding."""
     m = len(g.b)
     if g.eager:
         return np.full(m, IN, np.int8)
     if _linear_ok(g):
         lo, hi = g.var_bounds
-        u = _cap(g, t, np.arange(m))
+        u = _cap(g, t, doses)
         band = near * g.scale / g.sigma
         return np.where(u >= hi + band, AT_BOUND, np.where((u <= hi - band) & (u >= lo), LINEAR, IN)).astype(np.int8)
-    return np.where(g.excess(t) >= -near * g.scale, IN, AT_BOUND).astype(np.int8)
+    return np.where(g.excess(t, doses) >= -near * g.scale, IN, AT_BOUND).astype(np.int8)
 
 
-def _violated(g: RowGroup, t: np.ndarray, state: np.ndarray) -> np.ndarray:
+def _violated(g: RowGroup, t: np.ndarray, state: np.ndarray, doses: dict) -> np.ndarray:
     """Left-out rows whose assumption fails at ``t`` (beyond VIOLATION_TOL x scale)."""
     tol = VIOLATION_TOL * g.scale
     out = []
-    bound = np.flatnonzero(state == AT_BOUND)
-    if bound.size:
-        out.append(bound[g.excess(t, bound) > tol])
-    lin = np.flatnonzero(state == LINEAR)
-    if lin.size:
+    bound = state == AT_BOUND
+    if bound.any():
+        out.append(np.flatnonzero(bound & (g.excess(t, doses) > tol)))
+    lin = state == LINEAR
+    if lin.any():
         lo, hi = g.var_bounds
-        u = _cap(g, t, lin)
-        out.append(lin[(u > hi + tol / g.sigma) | (u < lo - tol / g.sigma)])
+        u = _cap(g, t, doses)
+        out.append(np.flatnonzero(lin & ((u > hi + tol / g.sigma) | (u < lo - tol / g.sigma))))
     return np.concatenate(out) if out else np.zeros(0, int)
 
 
@@ -191,20 +211,24 @@ def _linear_cost(groups, states, c_t) -> np.ndarray:
     c = np.array(c_t, float)
     for g, st in zip(groups, states):
         lin = np.flatnonzero(st == LINEAR)
-        if lin.size:
-            c -= (np.asarray(g.var_cost)[lin] / g.sigma) @ g.M[lin]
+        if lin.size:  # sum_j w_j / sigma * M_j, accumulated over the structure's rows (no copy of A[lin])
+            wa = np.zeros(g.A.shape[0])
+            np.add.at(wa, g.index[lin], np.asarray(g.var_cost)[lin] / g.sigma)
+            c -= g.sign * (wa @ g.A)
     return c
 
 
 def _coarse_guess(c_t, t_upper, groups) -> np.ndarray | None:
-    """The LP on every COARSE-th row of every group (variable costs x COARSE), all rows in: a first guess."""
+    """The optimum of the LP on every COARSE-th row of every group (variable costs x COARSE): a first guess.
+    Solved the same way (its own coarser guess) while it has more than COARSE_ROWS rows, else at once."""
     sub = []
     for g in groups:
         r = np.arange(0, len(g.b), COARSE)
         cost = None if g.var_cost is None else np.asarray(g.var_cost)[r] * COARSE
-        sub.append(RowGroup(g.key, g.index[r], g.M[r], g.b[r], g.scale, g.sigma, g.var_bounds, cost, eager=True))
-    res = solve_lazy(c_t, t_upper, sub, np.zeros(len(c_t)))
-    return res.t
+        sub.append(RowGroup(g.key, g.index[r], g.A, g.sign, g.b[r], g.scale, g.sigma, g.var_bounds, cost))
+    if sum(len(g.b) for g in sub) > COARSE_ROWS:
+        return solve_lazy(c_t, t_upper, sub).t
+    return solve_lazy(c_t, t_upper, [dataclasses.replace(g, eager=True) for g in sub], np.zeros(len(c_t))).t
 
 
 def solve_lazy(c_t: np.ndarray, t_upper: float, groups: list[RowGroup], t_guess: np.ndarray | None = None, *,
@@ -218,7 +242,8 @@ def solve_lazy(c_t: np.ndarray, t_upper: float, groups: list[RowGroup], t_guess:
         if t_guess is None:
             t_guess = np.zeros(len(c_t))
     model = _Model(c_t, t_upper)
-    states = [_states(g, t_guess, near_fraction) for g in groups]
+    doses: dict = {}
+    states = [_states(g, t_guess, near_fraction, doses) for g in groups]
     for gi, g in enumerate(groups):
         model.add(gi, g, np.flatnonzero(states[gi] == IN))
     h = model.h
@@ -237,8 +262,9 @@ def solve_lazy(c_t: np.ndarray, t_upper: float, groups: list[RowGroup], t_guess:
                 return LazyResult(status, None, {}, npass, model.n_rows, iterations)
             t = np.asarray(h.getSolution().col_value[:n], float)
         added = 0
+        doses = {}
         for gi, g in enumerate(groups):
-            viol = _violated(g, t, states[gi])
+            viol = _violated(g, t, states[gi], doses)
             if viol.size:
                 states[gi][viol] = IN
                 model.add(gi, g, viol)

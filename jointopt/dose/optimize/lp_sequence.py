@@ -276,16 +276,16 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
             hard &= ~floor  # where the floor is above p it supersedes the cover row
         if hard.any():  # covered stays covered: -A t <= -p
             idx = np.flatnonzero(hard)
-            groups.append(RowGroup(("keep", k), idx, -A[idx], np.full(idx.size, -p * (1 + mg)), p))
+            groups.append(RowGroup(("keep", k), idx, A, -1.0, np.full(idx.size, -p * (1 + mg)), p))
         if floor is not None and floor.any():
             idx = np.flatnonzero(floor)
-            groups.append(RowGroup(("keep", k), idx, -A[idx], np.full(idx.size, -f * (1 - 1e-9)), p))
+            groups.append(RowGroup(("keep", k), idx, A, -1.0, np.full(idx.size, -f * (1 - 1e-9)), p))
     for k, hard in enumerate(hard_cover):
         vol = problem.target_volumes_cm3[k]
         soft = np.flatnonzero((~hard | (escalate > 0)) & (vol > 0))
         if soft.size:  # surrogate s_j: p s_j - A_j t <= 0, 0 <= s_j <= 1 + escalate, cost -w_j
             A, pk = problem.target_rates[k], problem.prescription_gy[k] * (1 + mg)
-            groups.append(RowGroup(("cover", k), soft, -A[soft], np.zeros(soft.size), problem.prescription_gy[k],
+            groups.append(RowGroup(("cover", k), soft, A, -1.0, np.zeros(soft.size), problem.prescription_gy[k],
                                    pk, (0.0, 1.0 + escalate), -problem.point_weights(k)[soft]))
     if problem.v150_max_fraction is not None:
         for k, (A, vol, p) in enumerate(zip(problem.target_rates, problem.target_volumes_cm3, problem.prescription_gy)):
@@ -294,7 +294,7 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
             free[_hot_release(A @ t_ref, vol, h, problem.v150_max_fraction * vol.sum())] = True
             rows = np.flatnonzero(~free & (A.sum(axis=1) * T > h))
             if rows.size:
-                groups.append(RowGroup(("hot", k), rows, A[rows], np.full(rows.size, h), h))
+                groups.append(RowGroup(("hot", k), rows, A, 1.0, np.full(rows.size, h), h))
     for k, (B, vol, lim, alw) in enumerate(zip(problem.oar_rates, problem.oar_volumes_cm3, problem.limit_gy,
                                                problem.allowance_cm3)):
         L = lim * (1 - mg)
@@ -302,7 +302,7 @@ def _hard_lp(problem: DVProblem, t_ref: np.ndarray, hard_cover, epsilon_time: fl
         free[_hot_release(B @ t_ref, vol, L, alw, strict=True)] = True
         rows = np.flatnonzero(~free & (B.sum(axis=1) * T > L))
         if rows.size:
-            groups.append(RowGroup(("oar", k), rows, B[rows], np.full(rows.size, L), L))
+            groups.append(RowGroup(("oar", k), rows, B, 1.0, np.full(rows.size, L), L))
     if not groups:
         return np.full(n, T), {}
     res = solve_lazy(np.full(n, epsilon_time / T), T, groups)
