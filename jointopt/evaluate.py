@@ -72,6 +72,24 @@ def verify_channels(case, channels, *, check_spacing_mm: float = VERIFY_SPACING_
     viol: list[str] = []
     checks: list[ChannelCheck] = []
     axes = []
+    # the exact clearance of every channel's dense axis in one query (one distance tree, not one per channel)
+    dense_of = {}
+    for c in channels:
+        axis = np.asarray(c.axis_mm, dtype=float)
+        if axis.ndim == 2 and axis.shape[1] == 3 and len(axis) >= 2 and np.all(np.isfinite(axis)):
+            dense = densify_polyline(axis, check_spacing_mm)
+            s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+            walled = inside = np.ones(len(dense), dtype=bool)
+            gv: list[str] = []
+            if getattr(c, "kind", "implant") != "implant":
+                gv, walled, inside = _guide_rules(case, c, dense, s)
+            dense_of[id(c)] = (dense, s, walled, inside, gv)
+    walled_pts = [d[0][d[2]] for d in dense_of.values()]
+    all_clear = walls.clearance_mm(np.vstack(walled_pts)) if sum(len(w) for w in walled_pts) else np.zeros(0)
+    clear_of, k0 = {}, 0
+    for key, w in zip(dense_of, walled_pts):
+        clear_of[key] = all_clear[k0:k0 + len(w)]
+        k0 += len(w)
     for c in channels:
         cid = int(c.id)
         axis = np.asarray(c.axis_mm, dtype=float)
@@ -106,15 +124,10 @@ def verify_channels(case, channels, *, check_spacing_mm: float = VERIFY_SPACING_
                         f"at {np.round(axis[k + 1], 2).tolist()}")
         # clearance from the implant surface and voids, exact, on a dense resampling of the axis (a guide: up to
         # its lead; the lead pierces the wall at the exit by design, the tissue part has its own rules)
-        dense = densify_polyline(axis, check_spacing_mm)
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
-        walled = np.ones(len(dense), dtype=bool)
-        inside = np.ones(len(dense), dtype=bool)
+        dense, s, walled, inside, gv = dense_of[id(c)]
         kind = getattr(c, "kind", "implant")
-        if kind != "implant":
-            gv, walled, inside = _guide_rules(case, c, dense, s)
-            viol += [f"channel {cid} ({kind}): {v}" for v in gv]
-        clear = walls.clearance_mm(dense[walled]) if walled.any() else np.full(1, np.inf)
+        viol += [f"channel {cid} ({kind}): {v}" for v in gv]
+        clear = clear_of[id(c)] if walled.any() else np.full(1, np.inf)
         height = walls.height_mm(dense[inside])
         cmin = float(clear.min())
         if cmin < ch.clearance_mm - TOL.verify_distance_mm:

@@ -233,14 +233,17 @@ def lumens_open(mesh: trimesh.Trimesh, axes_mm: list[np.ndarray]) -> list[bool]:
     outside the printed body (winding number < 1/2)?"""
     V = np.asarray(mesh.vertices, dtype=np.float64)
     F = np.asarray(mesh.faces, dtype=np.int64)
-    out = []
+    probes = []
     for axis in axes_mm:
         axis = np.asarray(axis, dtype=float)
         t0 = (axis[1] - axis[0]) / np.linalg.norm(axis[1] - axis[0])
-        probe = np.vstack([axis[0] - 0.5 * t0, axis])
-        w = np.asarray(igl.fast_winding_number(V, F, probe)) if len(F) else np.zeros(len(probe))
-        out.append(bool(np.all(w < 0.5)))
-    return out
+        probes.append(np.vstack([axis[0] - 0.5 * t0, axis]))
+    if not probes:
+        return []
+    P = np.vstack(probes)  # one winding-number tree for every lumen
+    w = np.asarray(igl.fast_winding_number(V, F, P)) if len(F) else np.zeros(len(P))
+    ends = np.cumsum([len(p) for p in probes])[:-1]
+    return [bool(np.all(x < 0.5)) for x in np.split(w, ends)]
 
 
 def check_mesh_file(path: Path, *, expected_bodies: int | tuple[int, int], expected_volume_mm3: float | None = None,
