@@ -18,8 +18,9 @@ import io
 from typing import TYPE_CHECKING
 
 import numpy as np
-from matplotlib.figure import Figure
-from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+if TYPE_CHECKING:  # matplotlib is imported where a figure is drawn (0.4 s: not for every CLI start)
+    from matplotlib.figure import Figure
 
 from ..dose.tg43 import dose_gy
 from ..evaluate import COVERAGE_NS, coverage_curve
@@ -163,6 +164,8 @@ def _vec(v) -> str:
 
 # -------------------------------------------------------------------------------------------------- figures
 def _add_mesh(ax, mesh, color, alpha):
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
     faces = np.asarray(mesh.faces)
     if len(faces) > _MAX_FACES:
         faces = faces[:: int(np.ceil(len(faces) / _MAX_FACES))]
@@ -190,6 +193,8 @@ def layout_figure(plan: dict, case) -> Figure:
         a = np.asarray(c["axis_mm"], float)
         lo, hi = np.minimum(lo, a.min(axis=0)), np.maximum(hi, a.max(axis=0))
     mid, r = 0.5 * (lo + hi), 0.5 * float((hi - lo).max())
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(11.0, 5.4))
     views = ((n, "view along the entry normal (from outside, onto the entry face)"),
              (-u, "side view (perpendicular to the entry normal)"))
@@ -252,6 +257,8 @@ def dvh_figure(plan: dict) -> Figure | None:
     limits = _structure_limits(plan)
     ncol = min(3, len(names))
     nrow = int(np.ceil(len(names) / ncol))
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(3.8 * ncol, 2.9 * nrow), layout="constrained")
     for k, name in enumerate(names):
         ax = fig.add_subplot(nrow, ncol, k + 1)
@@ -298,6 +305,8 @@ def isodose_figure(plan: dict, case) -> tuple[Figure | None, dict]:
               + [(t.name, t.mesh.to_trimesh(), _TARGET_COLORS[i % 3], "-") for i, t in enumerate(case.targets)]
               + [(o.name, o.mesh.to_trimesh(), _OAR_COLORS[i % 5], "--") for i, o in enumerate(case.oars)])
     box = np.vstack([case.implant.vertices_mm, pos] + [t.mesh.vertices_mm for t in case.targets])
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(12.5, 5.2), layout="constrained")
     facts = {"centroid_mm": centroid, "prescription_gy": rx, "spacing_mm": []}
     for k, (title, normal, (e1, e2)) in enumerate(planes):
@@ -350,6 +359,8 @@ def coverage_figure(plan: dict, case) -> tuple[Figure | None, dict]:
     grid_mm = float((plan.get("coverage_points") or {}).get("grid_mm", 1.0))
     ncol = min(3, len(case.targets))
     nrow = int(np.ceil(len(case.targets) / ncol))
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(4.4 * ncol, 3.3 * nrow), layout="constrained")
     facts = {}
     for k, t in enumerate(case.targets):

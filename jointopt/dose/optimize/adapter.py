@@ -31,10 +31,14 @@ import sys
 import threading
 import warnings
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import cvxpy as cp
 
 from ...status import CVXPY, Status, from_backend
+
+if TYPE_CHECKING:  # cvxpy is imported where it is used (0.6 s: not for every CLI start)
+    import cvxpy as cp
 
 #: solvers accepted for linear programs, and for mixed-integer programs
 LP_SOLVERS = ("HIGHS", "CLARABEL")
@@ -114,6 +118,7 @@ def solve(prob: cp.Problem, solver: str, opts: dict, warm: dict | None = None) -
 
 
 def _solve_inner(prob, solver, opts, warm) -> tuple[Status, str]:
+    import cvxpy as cp
     try:
         if warm:
             data, chain, inv = prob.get_problem_data(solver, canon_backend=_CANON_BACKEND, solver_opts=dict(opts))

@@ -35,7 +35,6 @@ from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
-import cvxpy as cp
 
 from ...constants import (DOSE_MIP_REL_GAP, DOSE_TIME_LIMIT_S, DOSE_VOLUME_EPSILON_TIME, DOSE_VOLUME_TARGET_WEIGHTING,
                           DOSE_VOLUME_THRESHOLD_MARGIN, V150_FACTOR)
@@ -283,6 +282,7 @@ class DoseVolumeModel:
 
     # -- cvxpy model
     def build(self, relax: bool):
+        import cvxpy as cp
         S, T, opts = self.S, self.t_max, self.options
         n_act = self.act_idx.size
 

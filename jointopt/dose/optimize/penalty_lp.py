@@ -27,7 +27,6 @@ from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
-import cvxpy as cp
 
 from ...constants import (PENALTY_MAX_TARGET_FACTOR, PENALTY_W_MODULATION, PENALTY_W_OAR_OVER, PENALTY_W_TARGET_OVER,
                           PENALTY_W_TARGET_UNDER)
@@ -119,6 +118,7 @@ def optimize_dwell_times(structures: Sequence[DoseStructure], *, modulation_pair
     Documented degenerate cases (no solver call): n = 0 dwells -> OPTIMAL with an empty array; all-zero dose
     columns in no modulation pair get t = 0; nothing penalized depends on any dwell -> t = 0, OPTIMAL.
     """
+    import cvxpy as cp
     t_start = time.perf_counter()
     name = check_solver(solver, mip=False)
     if formulation not in ("auto", "primal", "dual"):
