@@ -300,13 +300,16 @@ class ValidityChecker:
     def points_mask(self, points_mm: np.ndarray) -> np.ndarray:
         """Per-point validity (same rules as :meth:`points_ok`)."""
         ok = (self.field(points_mm) >= self._wall_req) & (self.field.walls.height_mm(points_mm) >= -1e-9)
-        if not self.obstacles.empty:
-            ok &= self.obstacles.min_distance(points_mm, upper_bound_mm=self._sep_req) >= self._sep_req
+        return self._separated(points_mm, ok)
+
+    def _separated(self, points_mm: np.ndarray, ok: np.ndarray) -> np.ndarray:
+        """``ok`` and far enough from the obstacle channels (queried only where ``ok``)."""
+        if not self.obstacles.empty and ok.any():
+            P = np.atleast_2d(points_mm)
+            ok[ok] = self.obstacles.min_distance(P[ok], upper_bound_mm=self._sep_req) >= self._sep_req
         return ok
 
     def free_mask(self, points_mm: np.ndarray) -> np.ndarray:
         """Which sample points lie in the free space (for RRT sampling)."""
         ok = (self.field(points_mm) >= self._wall_req) & (self.field.walls.height_mm(points_mm) >= 0)
-        if not self.obstacles.empty:
-            ok &= self.obstacles.min_distance(points_mm, upper_bound_mm=self._sep_req) >= self._sep_req
-        return ok
+        return self._separated(points_mm, ok)
