@@ -126,6 +126,7 @@ class _Model:
         self.h = h = highspy.Highs()
         h.setOptionValue("output_flag", False)
         h.setOptionValue("solver", "simplex")
+        h.setOptionValue("presolve", "off")  # small models re-solved from their basis: presolve only costs (2x)
         self.n = n = len(c_t)
         self.inf = h.getInfinity()
         h.addVars(n, np.zeros(n), np.full(n, float(t_upper)))
