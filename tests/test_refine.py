@@ -122,6 +122,74 @@ def test_cubic_interpolant_reproduces_linear_fields_and_measures_its_margin(rng)
     assert grid.margin_mm == pytest.approx(0.06)
 
 
+@pytest.mark.parametrize("interpolation", ["cubic", "linear"])
+def test_numpy_interpolant_is_the_casadi_one_with_its_derivatives(open_box, rng, interpolation):
+    """The NLP's interpolant (numpy, with gradient and Hessian) against CasADi's B-spline / interpolant and
+    CasADi's AD of it (the trilinear one's Hessian: its exact mixed second derivatives inside a cell)."""
+    import casadi as ca
+
+    case, env = open_box
+    grid = ClearanceGrid(env, [np.array([[-10.0, -10, 0], [10, 10, 50]])], RefineOptions(interpolation=interpolation))
+    pts = grid.valid_lo + rng.random((300, 3)) * (grid.valid_hi - grid.valid_lo)
+    F, G, H6 = grid.fgh(pts)
+    xm = ca.MX.sym("x", 3)
+    fv = grid.clr(xm)
+    Fc, Gc, Hc = (np.asarray(v) for v in ca.Function("gh", [xm], [fv, ca.gradient(fv, xm), ca.vec(ca.hessian(
+        fv, xm)[0])]).map(len(pts))(pts.T))
+    assert np.max(np.abs(F - Fc.ravel())) < 1e-12 and np.max(np.abs(G - Gc.T)) < 1e-12
+    assert np.max(np.abs(grid.spline.value(pts) - F)) < 1e-12
+    if interpolation == "cubic":
+        assert np.max(np.abs(H6 - Hc[[0, 3, 6, 4, 7, 8]].T)) < 1e-11
+    else:
+        assert np.allclose(H6[:, [0, 3, 5]], 0.0) and np.max(np.abs(F - env.field(pts))) < 1e-9
+    # the callback (IPOPT's view): values only, or with the derivatives
+    out = np.asarray(grid.callback(len(pts))(pts.ravel())).ravel()
+    assert np.array_equal(out, np.concatenate([F, G.ravel(), H6.ravel()]))
+    out0 = np.asarray(grid.callback(len(pts), derivatives=False)(pts.ravel())).ravel()
+    assert np.allclose(out0[:len(pts)], F, atol=1e-12, rtol=0) and not out0[len(pts):].any()
+
+
+def test_round_derivatives_match_finite_differences(open_box, three_channels):
+    """A joint round (fixed and moving pairs, mapped kernels scattered by hand, the interpolant through its
+    expansion): the Jacobian and the Lagrangian's Hessian IPOPT gets against central differences."""
+    import casadi as ca
+
+    from jointopt.channels.refine.nlp import ChannelNLP
+    from jointopt.channels.refine.rounds import _segment_for
+
+    case, env = open_box
+    chans = list(three_channels.channels)
+    by_id = {s.id: s for s in three_channels.segments}
+    segs = [_segment_for(c, by_id[c.segment_id]) for c in chans[:2]]
+    opts = RefineOptions()
+    nlp = ChannelNLP(case, env, chans[:2], segs, [np.asarray(chans[2].axis_mm)], opts)
+    asm = nlp.assemble()
+    fixed, moving, _ = nlp.pairs_at(nlp.x0, opts.pair_reach_mm + 3.0)
+    assert fixed and moving
+    nlp_dict, funcs, keys = nlp.round_problem(asm, fixed, moving)
+    r = np.random.default_rng(0)
+    x = np.concatenate(nlp.x0) + 1e-3 * r.standard_normal(sum(len(a) for a in nlp.x0))
+    p = nlp.centres(nlp.x0)
+    g_fn = ca.Function("g", [nlp_dict["x"], nlp_dict["p"]], [nlp_dict["g"]])
+    g, J = funcs["jac_g"](x, p)
+    J = np.asarray(ca.densify(J))
+    assert np.max(np.abs(np.asarray(g).ravel() - np.asarray(g_fn(x, p)).ravel())) < 1e-10
+    lam = r.standard_normal(J.shape[0])
+    H = np.asarray(ca.densify(funcs["hess_lag"](x, p, 0.7, lam)))
+    assert np.array_equal(H, np.triu(H))
+    H = H + np.triu(H, 1).T
+    eps = 1e-6
+    for i in r.choice(len(x), 60, replace=False):
+        e = np.zeros(len(x))
+        e[i] = eps
+        dg = (np.asarray(g_fn(x + e, p)) - np.asarray(g_fn(x - e, p))).ravel() / (2 * eps)
+        assert np.max(np.abs(dg - J[:, i])) < 1e-6
+        gp, gm = funcs["grad_f"](x + e, p)[1], funcs["grad_f"](x - e, p)[1]
+        Jp, Jm = (np.asarray(ca.densify(funcs["jac_g"](x + s * e, p)[1])) for s in (1, -1))
+        col = 0.7 * np.asarray(gp - gm).ravel() / (2 * eps) + lam @ (Jp - Jm) / (2 * eps)
+        assert np.max(np.abs(col - H[:, i])) < 1e-5 * max(1.0, np.abs(H).max())
+
+
 # --------------------------------------------------------------------------------------------- known answers
 def test_straight_corridor_gives_a_straight_channel(open_box):
     case, env = open_box

@@ -1,18 +1,23 @@
 """The clearance interpolant of the refinement NLP: the planner's clearance grid restricted to a box around the
-channels, as a CasADi function, with the position bounds that keep points inside its valid part and its
-measured clearance margin.
+channels, with the position bounds that keep points inside its valid part and its measured clearance margin.
 
-Default ``interpolation="cubic"``: ``casadi.Function.bspline`` of degree 3 whose coefficients are the grid
-values (a C2 smoothing that reproduces linear fields; no fit, so it builds in milliseconds); its margin is its
-largest over-estimate of the exact wall distance at ``margin_samples`` sample points of the box (x 1.25, as the
-planner does for its grid), at least the grid's error, plus the case's extra margin. ``"linear"`` is CasADi's
-trilinear interpolant, identical to the planner's lookup (and its margin). Sign convention: positive inside the
-free space (``jointopt.channels.validity``).
+Default ``interpolation="cubic"``: a tensor-product B-spline of degree 3 whose coefficients are the grid values
+(a C2 smoothing that reproduces linear fields; no fit, so it builds in milliseconds); its margin is its largest
+over-estimate of the exact wall distance at ``margin_samples`` sample points of the box (x 1.25, as the planner
+does for its grid), at least the grid's error, plus the case's extra margin. ``"linear"`` is the trilinear
+interpolant, identical to the planner's lookup (and its margin). Sign convention: positive inside the free
+space (``jointopt.channels.validity``).
+
+The NLP evaluates it in compiled code (:class:`TensorSpline`: value, gradient and Hessian at all its check
+points in one call, far cheaper than CasADi's B-spline derivatives), through a CasADi callback
+(:meth:`ClearanceGrid.callback`); :attr:`ClearanceGrid.clr` is the same interpolant as a CasADi function
+(``Function.bspline`` / ``interpolant``), equal to round-off, for checks.
 """
 from __future__ import annotations
 
 import numpy as np
 
+from .kernels import spline_eval
 from .options import CHECK_POINT_INSET_MM, NODE_INSET_MM, RefineOptions
 
 #: slack of the grid-index rounding when the clearance grid is cut to a box (in grid cells)
@@ -32,8 +37,8 @@ def casadi_module():
 class ClearanceGrid:
     """The clearance interpolant on the planner's grid restricted to a box around some channels (+ padding),
     the position bounds that keep check points inside it, and its clearance margin. Built once and shared by
-    every program on the same channels (CasADi caches the interpolant's derivative functions, and the margin
-    is measured once)."""
+    every program on the same channels (the margin is measured once; the callbacks are made once per number of
+    points)."""
 
     def __init__(self, env, points, options: RefineOptions):
         """env : the planning Environment; points : sequence of (k, 3) float arrays (mm, case frame) the box must
@@ -42,14 +47,28 @@ class ClearanceGrid:
         self.env, self.o = env, options
         self._box(np.vstack(points))
         self.clr = self._interpolant()
-        ca = self.ca
-        xm = ca.MX.sym("x", 3)
-        fv = self.clr(xm)
-        # value, gradient and Hessian of the interpolant at one point (for the hand-assembled Lagrangian
-        # Hessian: second derivatives of a mapped interpolant through CasADi's AD cost one map call per colour)
-        self.gh = ca.Function("clearance_gh", [xm], [fv, ca.gradient(fv, xm), ca.vec(ca.hessian(fv, xm)[0])],
-                              {"never_inline": True})
+        axes, vals = self.grid_values()
+        self.spline = TensorSpline(axes, vals, 3 if options.interpolation == "cubic" else 1)
+        self._callbacks: dict = {}
+        self.programs: dict = {}  # derivative functions of one-channel programs by shape (ChannelNLP.assemble)
         self.margin_mm = self._grid_margin()
+
+    def fgh(self, points_mm):
+        """Value (k,), gradient (k, 3) and Hessian (k, 6: xx, xy, xz, yy, yz, zz) of the interpolant at
+        points (k, 3) (numpy; the NLP's interpolant, equal to :attr:`clr` up to round-off)."""
+        return self.spline(points_mm)
+
+    def callback(self, n_points: int, derivatives: bool = True):
+        """CasADi function: the interpolant at ``n_points`` points, ``vec(Q)`` (3 n, point after point) ->
+        ``[F; vec(G); vec(H6)]`` (10 n; gradient and Hessian point after point), evaluated by :meth:`fgh`
+        (without ``derivatives``: G and H6 are zero, for the values of f and g at IPOPT's trial points). The
+        last result is cached, so the IPOPT callbacks at one iterate evaluate the spline once."""
+        key = (n_points, derivatives)
+        cb = self._callbacks.get(key)
+        if cb is None:
+            name = f"clearance_{'fgh' if derivatives else 'f'}_{n_points}"
+            cb = self._callbacks[key] = _spline_function(name, self.spline, n_points, derivatives)
+        return cb
 
     def _box(self, pts):
         fld = self.env.field
@@ -117,10 +136,104 @@ class ClearanceGrid:
         pts = pts[sel][:self.o.margin_samples]
         if len(pts) == 0:
             return float(env.margin_mm)
-        approx = np.asarray(self.clr.map(len(pts))(pts.T)).ravel()
+        approx = self.spline.value(pts)
         exact = env.walls.clearance_mm(pts, band_mm=fld.band_mm)
         over = float(np.max(approx - exact))
         return max(float(fld.error_mm), 1.25 * over) + extra
 
 
-__all__ = ["ClearanceGrid", "casadi_module"]
+class TensorSpline:
+    """The clearance interpolant in compiled code (:func:`.kernels.spline_eval`): a tensor-product B-spline of
+    degree 3 (uniform knots, basis ``j`` centred on grid node ``j``, coefficients = the grid values; CasADi's
+    ``Function.bspline`` above) or 1 (trilinear), with its gradient and Hessian. Basis functions beyond the
+    grid count with coefficient zero (as in CasADi's B-spline)."""
+
+    def __init__(self, axes, values, degree: int):
+        if degree not in (1, 3):  # pragma: no cover - ClearanceGrid passes 1 or 3
+            raise ValueError("degree must be 1 or 3")
+        self.degree = degree
+        self.lo = np.array([a[0] for a in axes], dtype=float)
+        self.h = float(axes[0][1] - axes[0][0])
+        self.pad = 2 if degree == 3 else 0
+        padded = np.pad(np.asarray(values, dtype=float), self.pad)
+        self.shape = np.array(padded.shape, dtype=np.int64)
+        self.coef = np.ascontiguousarray(padded).ravel()
+
+    def value(self, points_mm) -> np.ndarray:
+        """The interpolant's value at points (k, 3) -> (k,)."""
+        return self(points_mm, derivatives=False)[0]
+
+    def __call__(self, points_mm, derivatives: bool = True):
+        """Value (k,), gradient (k, 3) and Hessian (k, 6: xx, xy, xz, yy, yz, zz) at points (k, 3) (without
+        ``derivatives``: the value and None, None)."""
+        P = np.array(np.atleast_2d(points_mm), dtype=float, order="C")  # (a writable copy: one compiled kernel)
+        k = len(P)
+        F = np.empty(k)
+        G = np.empty((k, 3)) if derivatives else np.empty((0, 3))
+        H6 = np.empty((k, 6)) if derivatives else np.empty((0, 6))
+        spline_eval(self.coef, self.shape, self.lo, self.h, self.degree, self.pad, P, F, G, H6, derivatives)
+        return (F, G, H6) if derivatives else (F, None, None)
+
+
+def numeric_function(name: str, sizes_in, size_out: int, fn):
+    """A CasADi function of dense column vectors (lengths ``sizes_in``) -> one dense column (``size_out``),
+    evaluated in Python by ``fn(*inputs, out)`` on numpy views of CasADi's buffers (no copies). Keep the
+    returned object alive while CasADi may call it."""
+    global _CALLBACK_CLASS
+    if _CALLBACK_CLASS is None:
+        _CALLBACK_CLASS = _numeric_callback_class()
+    return _CALLBACK_CLASS(name, [int(n) for n in sizes_in], int(size_out), fn)
+
+
+def _numeric_callback_class():
+    ca = casadi_module()
+
+    class NumericCallback(ca.Callback):
+        def __init__(self, name, sizes_in, size_out, fn):
+            ca.Callback.__init__(self)
+            self.sizes_in, self.size_out, self.fn = sizes_in, size_out, fn
+            self.construct(name, {})
+
+        def get_n_in(self):
+            return len(self.sizes_in)
+
+        def get_n_out(self):
+            return 1
+
+        def get_sparsity_in(self, i):
+            return ca.Sparsity.dense(self.sizes_in[i], 1)
+
+        def get_sparsity_out(self, i):
+            return ca.Sparsity.dense(self.size_out, 1)
+
+        def has_eval_buffer(self):
+            return True
+
+        def eval_buffer(self, arg, res):
+            self.fn(*[np.frombuffer(a, dtype=np.float64) for a in arg], np.frombuffer(res[0], dtype=np.float64))
+            return 0
+
+    return NumericCallback
+
+
+def _spline_function(name, spline: TensorSpline, n: int, derivatives: bool):
+    """:class:`TensorSpline` at n points as a CasADi function ``vec(Q)`` (3 n) -> ``[F; vec(G); vec(H6)]``
+    (10 n; without ``derivatives`` G and H6 are zero), caching its last evaluation (IPOPT asks for f, g and
+    their derivatives at one iterate in turn)."""
+    last = {"key": None, "out": None}
+
+    def fn(q, out):
+        key = q.tobytes()
+        if key != last["key"]:
+            F, G, H6 = spline(q.reshape(n, 3), derivatives)
+            last["out"] = np.concatenate([F, G.ravel(), H6.ravel()]) if derivatives else np.concatenate(
+                [F, np.zeros(9 * n)])
+            last["key"] = key
+        out[:] = last["out"]
+
+    return numeric_function(name, [3 * n], 10 * n, fn)
+
+
+_CALLBACK_CLASS = None
+
+__all__ = ["ClearanceGrid", "TensorSpline", "casadi_module", "numeric_function"]

@@ -51,11 +51,14 @@ Formulation (one channel; the joint program stacks several and couples them by s
   enter a round is the rounds loop's business.
 * **Trust regions.** ``|p_i - c_i|^2 <= r_i^2`` on every node, the centres ``c`` a parameter of the NLP (set
   by the rounds loop to each round's start).
-* **Derivatives.** The derivatives of the parts that stay fixed are built once per program
-  (:meth:`ChannelNLP.assemble`); a round adds those of its trust-region and separation constraints
-  (:meth:`ChannelNLP.round_problem`). The Lagrangian's Hessian is assembled by hand for the interpolant (one
-  3 x 3 block per check point from one mapped value/gradient/Hessian call; CasADi's AD through a mapped
-  interpolant cost ~0.25 s per Hessian on gyn1) and by AD for the rest.
+* **Derivatives.** The interpolant is evaluated in numpy (:class:`.grid.TensorSpline`: value, gradient and
+  Hessian at every moving check point, one call per iterate) and enters the SX expressions as its second-order
+  expansion around the current point (``F + G.dq + dq' H dq / 2`` with ``dq = 0`` at evaluation), so CasADi's AD
+  of the rest gives the exact derivatives. The derivatives of the parts that stay the same in every round (the
+  objective, the blocks' own constraints, the trust regions with their centres a parameter) are built once per
+  program (:meth:`ChannelNLP.assemble`); the separation pairs of a round are mapped small kernels whose
+  derivatives are built once per process and scattered into the sparse Jacobian and Hessian by constant
+  matrices (:mod:`.pairs`), so a round costs no symbolic differentiation.
 * **Objective** (per channel): ``sum h_i + w_bend sum |u_i|^2 h_i - w_clear sum_k ds_k smin(clearance_k - R,
   cap) + w_h sum (h_{i+1} - h_i)^2`` -- length (mm), bending energy (``w_bend`` in mm^2: a 90 degree turn at
   r_min costs ``w_bend * pi / (2 r_min)`` = 1.6 mm of length), a reward for clearance above the minimum,
@@ -72,17 +75,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ...constants import TOL
 from ...geometry import arc_states, frozen, perpendicular
 from ...records import ArcPiece, Channel, DwellSegment
 from ..rrt import make_channel
+from .pairs import pair_terms, pair_values, pairs_at, point_segment_distance, requirement_bound
 from .grid import ClearanceGrid, casadi_module
-from .options import (ENTRY_CHORD_MID_MM, INITIAL_PIECE_EPS_MM, MIN_CHORD_MM, OUT_CHORD_MM, SAMPLE_SPACING_SLACK_MM,
-                      STRAIGHT_CURVATURE_PER_MM, TRUST_RADIUS_CAP_MM, RefineOptions)
+from .options import (ENTRY_CHORD_MID_MM, INITIAL_PIECE_EPS_MM, MIN_CHORD_MM, SAMPLE_SPACING_SLACK_MM,
+                      STRAIGHT_CURVATURE_PER_MM, RefineOptions)
 
 _N_SERIES = 9
 _S_COEF = [(-1) ** k / math.factorial(2 * k + 1) for k in range(_N_SERIES)]  # sin(sqrt x) / sqrt x
@@ -98,36 +102,26 @@ def _horner(x, coef):
     return r
 
 
-def _point_segment_distance(p, a, b) -> np.ndarray:
-    """Distance of points p (k, 3) to segments [a, b] (k, 3) row by row."""
-    ab = b - a
-    L2 = np.einsum("ij,ij->i", ab, ab)
-    lam = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(L2 > 0, L2, 1.0), 0.0, 1.0)
-    return np.linalg.norm(p - a - lam[:, None] * ab, axis=1)
-
-
-def _casadi_segment_d2(ca, P, A, B):
-    """Squared distance of the columns of P (3 x k) to the segments [A, B] (3 x k): C1 in P (the clipped
-    projection's derivative terms vanish where they switch)."""
-    e = B - A
-    lam = ca.fmin(ca.fmax(ca.sum1((P - A) * e) / ca.sum1(e * e), 0.0), 1.0)
-    d = P - A - ca.repmat(lam, 3, 1) * e
-    return ca.sum1(d * d)
-
-
 def _coarse_chords(poly: np.ndarray, chord_mm: float, sag_mm: float):
     """Chords through the vertices of a polyline (k, 3), each at most ``chord_mm`` long and deviating at most
     ``sag_mm`` from the polyline between its ends (or one polyline segment), with that deviation (exact: it is
-    attained at a vertex). Returns (c0 (c, 3), c1 (c, 3), sag (c,))."""
-    poly = np.asarray(poly, dtype=float)
+    attained at a vertex). Returns (c0 (c, 3), c1 (c, 3), sag (c,)) (read-only; cached by the polyline's
+    bytes, as the sequential pass meets every axis once per channel)."""
+    poly = np.ascontiguousarray(poly, dtype=float)
+    return _coarse_chords_cached(poly.tobytes(), poly.shape, float(chord_mm), float(sag_mm))
+
+
+@lru_cache(maxsize=512)
+def _coarse_chords_cached(data: bytes, shape, chord_mm: float, sag_mm: float):
+    poly = np.frombuffer(data, dtype=float).reshape(shape)
     seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
     if len(poly) < 2 or seg.sum() <= 0:
-        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
+        return frozen(np.zeros((0, 3))), frozen(np.zeros((0, 3))), frozen(np.zeros(0))
     if len(poly) == 2:  # a straight segment: split it evenly
         k = max(1, int(np.ceil(seg[0] / chord_mm)))
         f = np.linspace(0.0, 1.0, k + 1)[:, None]
         pts = poly[0] + f * (poly[1] - poly[0])
-        return pts[:-1], pts[1:], np.zeros(k)
+        return frozen(pts[:-1]), frozen(pts[1:]), frozen(np.zeros(k))
     s = np.concatenate([[0.0], np.cumsum(seg)])
     c0, c1, sag = [], [], []
     i = 0
@@ -135,14 +129,14 @@ def _coarse_chords(poly: np.ndarray, chord_mm: float, sag_mm: float):
         j, dev = i + 1, 0.0
         while j + 1 < len(poly) and s[j + 1] - s[i] <= chord_mm:
             inner = poly[i + 1:j + 1]
-            d = float(_point_segment_distance(inner, np.repeat(poly[i][None], len(inner), 0),
-                                              np.repeat(poly[j + 1][None], len(inner), 0)).max())
+            d = float(point_segment_distance(inner, np.repeat(poly[i][None], len(inner), 0),
+                                                    np.repeat(poly[j + 1][None], len(inner), 0)).max())
             if d > sag_mm:
                 break
             j, dev = j + 1, d
         c0.append(poly[i]), c1.append(poly[j]), sag.append(dev)
         i = j
-    return np.array(c0), np.array(c1), np.array(sag)
+    return frozen(np.array(c0)), frozen(np.array(c1)), frozen(np.array(sag))
 
 
 @dataclass
@@ -178,53 +172,87 @@ def _initial_guess(channel: Channel, piece_length_mm: float) -> _Init:
     return _Init(np.vstack(P), np.vstack(T), np.vstack(U), np.concatenate(H))
 
 
+def _arc_points(lib, P, T, U, H, frac):
+    """Points and tangents at arc length frac * h along every piece (3 x n each; ``lib`` = casadi for SX,
+    None for numpy arrays (3, n))."""
+    k2 = (U * U).sum(axis=0) if lib is None else lib.sum1(U * U)
+    xf = k2 * H ** 2 * frac ** 2
+    hs = H * frac
+    S, C, Cc = _horner(xf, _S_COEF), _horner(xf, _C_COEF), _horner(xf, _CC_COEF)
+    if lib is None:
+        return P + T * (hs * S) + U * (hs ** 2 * C), T * Cc + U * (hs * S)
+    rep = lib.repmat
+    return P + T * rep(hs * S, 3, 1) + U * rep(hs ** 2 * C, 3, 1), T * rep(Cc, 3, 1) + U * rep(hs * S, 3, 1)
 
 
 @dataclass
 class _Block:
-    """One channel inside the NLP (all SX). Variables, in order: node positions P (3 x n), tangents T (3 x n),
-    scaled curvature vectors W (3 x n), piece lengths H (1 x n), and the lifted interior check points Z
-    (3 x n (m - 1)): lifting makes every clearance and separation constraint a function of a few variables,
-    so the Hessian stays small however many separation pairs there are."""
+    """One channel inside the NLP (numeric; its SX is built by :meth:`ChannelNLP.assemble`). Variables, in
+    order: node positions P (3 x n), tangents T (3 x n), scaled curvature vectors W (3 x n), piece lengths H
+    (1 x n), and the lifted interior check points Z (3 x n (m - 1)): lifting makes every clearance and
+    separation constraint a function of a few variables, so the Hessian stays small however many separation
+    pairs there are. Check points Q (3 x K, K = n m + 1): column j n + i = piece i at j h_i / m (the nodes
+    P first), the last one the fixed end node."""
 
     channel: Channel
     segment: DwellSegment
     init: _Init
     n: int
     m: int
-    x: object  # SX column of variables
     x0: np.ndarray
     lbx: np.ndarray
     ubx: np.ndarray
-    Q: object  # SX 3 x K check points: column j n + i = piece i at j h_i / m; the last one = the fixed end node
-    s2: object  # SX 1 x K squared sub-interval length at each check point
-    hm2: object  # SX 1 x n squared sub-interval length of each piece, (h_i / m)^2
-    g: list
-    lbg: list
-    ubg: list
-    J: object  # SX objective share
-    q_fn: object  # numeric x -> (Q, s2, hm2)
-    j_fn: object  # numeric x -> J
     order: np.ndarray  # (K,) check-point columns in arc order (entry -> end node)
     mu: np.ndarray  # (K,) separation margin of each check point (mm)
-    hess_info: dict  # what _hess_own needs: the objective and clearance parts without the interpolant
+    end_clearance_mm: float  # the planner's grid value at the fixed end node
+
+    @property
+    def K(self) -> int:
+        return self.n * self.m + 1
+
+    def numeric(self, xb):
+        """Check points (K, 3), their squared sub-interval lengths s2 (K,) and those of the pieces hm2 (n,)."""
+        n, m = self.n, self.m
+        Q = np.vstack([xb[:3 * n].reshape(n, 3), xb[10 * n:].reshape(-1, 3), np.asarray(self.segment.start_mm)[None]])
+        hm2 = (xb[9 * n:10 * n] / m) ** 2
+        node_s2 = np.concatenate([hm2[:1], hm2[:-1] + hm2[1:]])
+        return Q, np.concatenate([node_s2, np.tile(hm2, m - 1), hm2[-1:]]), hm2
+
+    def point_vars(self, cols):
+        """For check-point columns ``cols``: the block-local variable indices of their coordinates (c, 3) (the
+        fixed end node: -1) and of the piece lengths in their s2 = (h1 / m)^2 + w2 (h2 / m)^2 (h1, h2, w2)."""
+        n, m = self.n, self.m
+        cols = np.asarray(cols, dtype=np.int64)
+        node, inner = cols < n, (cols >= n) & (cols < n * m)
+        q = np.where(node, 3 * cols, 10 * n + 3 * (cols - n))[:, None] + np.arange(3)
+        q[cols == n * m] = -1
+        piece = np.where(node, cols, np.where(inner, (cols - n) % n, n - 1))
+        first = node & (cols >= 1)  # a node after the first: the pieces before and after it
+        h1 = 9 * n + np.where(first, cols - 1, piece)
+        h2 = 9 * n + piece
+        return q, h1, h2, first.astype(float)
 
 
 @dataclass
 class Assembly:
-    """The parts of a program that stay the same in every round (built once by :meth:`ChannelNLP.assemble`).
+    """The parts of a program that stay the same in every round (built once by :meth:`ChannelNLP.assemble`):
+    SX functions of (x, trust centres p, interpolant values ip, their points qs[, multipliers]), and the MX
+    expressions that feed them (``ip`` from the numpy interpolant at ``qs``, a selection of ``x``).
 
     Constraint order of every round's NLP: the blocks' own constraints (``n_own``), one trust-region
     constraint per node (``n_tr``), then the round's separation pairs."""
 
-    x: object  # SX column of all variables (the blocks' in order)
-    c_par: object  # SX parameter: the trust-region centres (3 per node)
-    g_tr: list  # SX trust-region constraints |p_i - c_i|^2, one column per block
-    derivs: dict  # derivative functions of the fixed parts (grad_f, jac_own, hess_own, f, g_own)
+    fns: dict  # SX functions: f, grad_f, g, jac_g, hess (own + trust-region constraints)
+    xm: object  # MX symbols: variables and trust centres
+    pm: object
+    args: tuple  # MX (x, p, ip, qs, constants) for the SX functions
+    args0: tuple  # ... with the interpolant's derivatives zero (values: f and g)
     lbg_own: np.ndarray
     ubg_own: np.ndarray
     lbx: np.ndarray
     ubx: np.ndarray
+    n_tr: int
+    constants: np.ndarray  # the blocks' constants (ChannelNLP.block_constants)
 
     @property
     def n_own(self) -> int:
@@ -251,10 +279,8 @@ class ChannelNLP:
         self.inits = [_initial_guess(c, options.piece_length_mm) for c in channels]
         self.extra_ipopt: dict = {}  # IPOPT options merged last (debugging, e.g. print_level)
         self.grid = grid if grid is not None else ClearanceGrid(env, [i.P for i in self.inits], options)
-        self.clr = self.grid.clr
         self.R_clear = env.clearance_mm + self.grid.margin_mm + options.extra_clearance_mm
-        self.blocks = [self._block(b, c, s, init) for b, (c, s, init) in enumerate(zip(channels, segments,
-                                                                                        self.inits))]
+        self.blocks = [self._block(c, s, init) for c, s, init in zip(channels, segments, self.inits)]
         # fixed chords for separation: external polylines + the dwell segments of the channels in the program
         chords = [(-1, poly) for poly in fixed_polylines if len(poly) >= 2]
         if len(self.blocks) > 1:
@@ -270,6 +296,7 @@ class ChannelNLP:
         self.F1 = np.vstack(F1) if F1 else np.zeros((0, 3))
         self.Fsag = np.concatenate(Fsag) if Fsag else np.zeros(0)
         self.Fown = np.concatenate(Fown) if Fown else np.zeros(0, dtype=int)
+        self.x_offsets = np.cumsum([0] + [len(b.x0) for b in self.blocks])
 
     @property
     def x0(self) -> list[np.ndarray]:
@@ -282,9 +309,51 @@ class ChannelNLP:
         return int(sum(blk.n for blk in self.blocks))
 
     # -- one channel -----------------------------------------------------------------------------------
-    def _block(self, b: int, channel: Channel, seg: DwellSegment, init: _Init) -> _Block:
-        ca, o = self.ca, self.o
+    def _block(self, channel: Channel, seg: DwellSegment, init: _Init) -> _Block:
+        o, kmax = self.o, self.kmax
         n, m = init.n, o.checks_per_piece
+        # initial guess: the RRT path exactly; the lifted points from the arcs
+        W0 = init.U / kmax
+        P0, T0, U0, H0 = init.P.T, init.T.T, kmax * W0.T, init.H
+        z0 = (np.hstack([_arc_points(None, P0, T0, U0, H0, j / m)[0] for j in range(1, m)]) if m > 1
+              else np.zeros((3, 0)))
+        x0 = np.concatenate([init.P.ravel(), init.T.ravel(), W0.ravel(), init.H, z0.T.ravel()])
+        h_lo = np.minimum(o.min_piece_length_mm, init.H)
+        h_hi = np.maximum(o.max_piece_length_mm, init.H)
+        nz = n * (m - 1)
+        gr = self.grid
+        lbx = np.concatenate([np.tile(gr.pos_lo, n), np.full(6 * n, -1.0), h_lo, np.tile(gr.valid_lo, nz)])
+        ubx = np.concatenate([np.tile(gr.pos_hi, n), np.full(6 * n, 1.0), h_hi, np.tile(gr.valid_hi, nz)])
+        x0 = np.clip(x0, lbx, ubx)
+        # arc order of the check points, and the separation margin of each (none on the last piece, next to the
+        # fixed dwell segment, so an RRT path that is tight there stays feasible)
+        K = n * m + 1
+        order = np.array([j * n + i for i in range(n) for j in range(m)] + [n * m])
+        mu = np.full(K, o.separation_margin_mm)
+        mu[order[(n - 1) * m:]] = 0.0
+        end_clr = float(self.env.field(np.asarray(seg.start_mm, dtype=float)[None])[0])
+        return _Block(channel, seg, init, n, m, x0, lbx, ubx, order, mu, end_clr)
+
+    def block_constants(self, blk: _Block) -> np.ndarray:
+        """The channel's constants in its SX (a parameter, so that the derivative functions of one shape of
+        program serve every channel of that shape): the end node (3), its direction (3), the planner's
+        clearance there (1) and the initial sub-intervals of the check points (K)."""
+        return np.concatenate([np.asarray(blk.segment.start_mm, dtype=float),
+                               np.asarray(blk.segment.direction, dtype=float), [blk.end_clearance_mm],
+                               np.tile(blk.init.H / blk.m, blk.m), [0.0]])
+
+    def _block_key(self, blk: _Block) -> tuple:
+        """What the structure of a block's SX depends on besides its constants (:meth:`block_constants`)."""
+        h0 = min(self.o.min_piece_length_mm, float(blk.init.H[0]))
+        return blk.n, blk.m, bool(h0 >= 2 * ENTRY_CHORD_MID_MM)
+
+    def _block_sx(self, blk: _Block, ip, qs, cst):
+        """The SX of one block: its variables, constraints (with bounds) and objective share. ``ip`` / ``qs``:
+        the interpolant's value, gradient and Hessian (1 + 3 + 6 rows) at the points ``qs`` (3 rows), one
+        column per moving check point, parameters of the expansion that stands for the interpolant; ``cst``
+        the block's constants (:meth:`block_constants`)."""
+        ca, o = self.ca, self.o
+        n, m, init = blk.n, blk.m, blk.init
         kmax = self.kmax
         P = ca.SX.sym("p", 3, n)
         T = ca.SX.sym("t", 3, n)
@@ -294,31 +363,9 @@ class ChannelNLP:
         x = ca.vertcat(ca.vec(P), ca.vec(T), ca.vec(W), ca.vec(H), ca.vec(Z))
         U = kmax * W
         k2 = ca.sum1(U * U)  # 1 x n
-        xx = k2 * H ** 2
-
-        def arc(frac):
-            """Points and tangents at arc length frac * h along every piece (3 x n each)."""
-            xf = xx * frac ** 2
-            hs = H * frac
-            S, C, Cc = _horner(xf, _S_COEF), _horner(xf, _C_COEF), _horner(xf, _CC_COEF)
-            pts = P + T * ca.repmat(hs * S, 3, 1) + U * ca.repmat(hs ** 2 * C, 3, 1)
-            tans = T * ca.repmat(Cc, 3, 1) + U * ca.repmat(hs * S, 3, 1)
-            return pts, tans
-
-        interior = ca.horzcat(*[arc(j / m)[0] for j in range(1, m)]) if m > 1 else ca.SX(3, 0)
-        # initial guess: the RRT path exactly; the lifted points from the arcs
-        x0_core = np.concatenate([init.P.ravel(), init.T.ravel(), (init.U / kmax).ravel(), init.H])
-        z0 = np.asarray(ca.Function("z0", [ca.vertcat(ca.vec(P), ca.vec(T), ca.vec(W), ca.vec(H))],
-                                    [ca.vec(interior)])(x0_core)).ravel()
-        x0 = np.concatenate([x0_core, z0])
+        interior = (ca.horzcat(*[_arc_points(ca, P, T, U, H, j / m)[0] for j in range(1, m)]) if m > 1
+                    else ca.SX(3, 0))
         h_lo = np.minimum(o.min_piece_length_mm, init.H)
-        h_hi = np.maximum(o.max_piece_length_mm, init.H)
-        nz = n * (m - 1)
-        gr = self.grid
-        lbx = np.concatenate([np.tile(gr.pos_lo, n), np.full(6 * n, -1.0), h_lo, np.tile(gr.valid_lo, nz)])
-        ubx = np.concatenate([np.tile(gr.pos_hi, n), np.full(6 * n, 1.0), h_hi, np.tile(gr.valid_hi, nz)])
-        x0 = np.clip(x0, lbx, ubx)
-
         g, lbg, ubg = [], [], []
 
         def add(expr, lo, hi):
@@ -327,11 +374,10 @@ class ChannelNLP:
             lbg.append(np.broadcast_to(np.asarray(lo, dtype=float), (expr.shape[0],)).copy())
             ubg.append(np.broadcast_to(np.asarray(hi, dtype=float), (expr.shape[0],)).copy())
 
-        p_end, t_end = arc(1.0)
-        start = np.asarray(seg.start_mm, dtype=float)
-        direction = np.asarray(seg.direction, dtype=float)
-        P_next = ca.horzcat(P[:, 1:], ca.DM(start)) if n > 1 else ca.DM(start)
-        T_next = ca.horzcat(T[:, 1:], ca.DM(direction)) if n > 1 else ca.DM(direction)
+        p_end, t_end = _arc_points(ca, P, T, U, H, 1.0)
+        start, direction, end_clearance, ds0 = cst[0:3], cst[3:6], cst[6], cst[7:].T
+        P_next = ca.horzcat(P[:, 1:], start) if n > 1 else start
+        T_next = ca.horzcat(T[:, 1:], direction) if n > 1 else direction
         add(p_end - P_next, 0.0, 0.0)  # exact arc update, positions
         add(t_end - T_next, 0.0, 0.0)  # ... and tangents
         add(ca.sum1(W * T), 0.0, 0.0)  # u perpendicular to t
@@ -340,9 +386,9 @@ class ChannelNLP:
             add(Z - interior, 0.0, 0.0)  # the lifted check points
         hm2 = (H / m) ** 2
         node_s2 = ca.horzcat(hm2[0], hm2[:-1] + hm2[1:]) if n > 1 else hm2
-        Q = ca.horzcat(P, Z, ca.DM(start))
+        Q = ca.horzcat(P, Z, start)
         s2 = ca.horzcat(node_s2, *([hm2] * (m - 1)), hm2[n - 1])
-        K = n * m + 1
+        K = blk.K
         sag = s2 * (kmax / 8.0)
         entry = self.case.entry
         inward = np.asarray(entry.inward, dtype=float)
@@ -361,287 +407,129 @@ class ChannelNLP:
         add(ca.dot(t_e, ca.DM(inward)), cos_a, np.inf)
         if o.keep_length:
             add(ca.sum2(H), -np.inf, float(init.H.sum()))
-        # clearance: the interpolant at the moving check points; the fixed end node takes the planner's own
-        # (trilinear) value, which the RRT checked, so the interpolants' difference cannot make it infeasible
-        f = ca.horzcat(self.clr.map(K - 1)(Q[:, :K - 1]), ca.DM(float(self.env.field(start[None])[0])))
-        clr_rest = -ca.sqrt(self.R_clear ** 2 + s2 / 4.0) - sag  # the part of the constraint without f
-        n_before = int(sum(len(v) for v in lbg))
-        add(f + clr_rest, 0.0, np.inf)
+        # clearance: the interpolant at the moving check points (its second-order expansion around qs, exact
+        # with its derivatives at qs = Q); the fixed end node takes the planner's own (trilinear) value, which
+        # the RRT checked, so the interpolants' difference cannot make it infeasible
+        dq = Q[:, :K - 1] - qs
+        Hs = ip[4:10, :]
+        quad = (Hs[0, :] * dq[0, :] ** 2 + Hs[3, :] * dq[1, :] ** 2 + Hs[5, :] * dq[2, :] ** 2
+                + 2 * (Hs[1, :] * dq[0, :] * dq[1, :] + Hs[2, :] * dq[0, :] * dq[2, :] + Hs[4, :] * dq[1, :] * dq[2, :]))
+        fhat = ip[0, :] + ca.sum1(ip[1:4, :] * dq) + 0.5 * quad
+        f = ca.horzcat(fhat, end_clearance)
+        add(f - ca.sqrt(self.R_clear ** 2 + s2 / 4.0) - sag, 0.0, np.inf)
         J = ca.sum2(H) + o.bend_weight_mm2 * ca.sum2(k2 * H)
         if n > 1 and o.length_regularization_per_mm > 0:
             J = J + o.length_regularization_per_mm * ca.sumsqr(H[1:] - H[:-1])
-        J_rest = J
-        ds0 = np.concatenate([np.tile(init.H / m, m), [0.0]])  # the initial sub-intervals (constants)
-        if o.clearance_weight > 0:
+        if o.clearance_weight > 0:  # (ds0: the initial sub-intervals, constants)
             a = f - self.R_clear
             cap, eps = o.clearance_cap_mm, o.clearance_smooth_mm
             smin = 0.5 * (a + cap - ca.sqrt((a - cap) ** 2 + eps ** 2))
-            J = J - o.clearance_weight * ca.mtimes(smin, ca.DM(ds0))
-        # x index of the first coordinate of each moving check point (nodes in P, interior points in Z)
-        cols = np.arange(K - 1)
-        var0 = np.where(cols < n, 3 * cols, 10 * n + 3 * (cols - n))
-        hess_info = {"J_rest": J_rest, "clr_rest": clr_rest, "clr_g0": n_before, "K": K, "var0": var0,
-                     "ds0": ds0}
-        q_fn = ca.Function(f"q{b}", [x], [Q, s2, hm2])
-        j_fn = ca.Function(f"j{b}", [x], [J])
-        # arc order of the check points, and the separation margin of each (none on the last piece, next to the
-        # fixed dwell segment, so an RRT path that is tight there stays feasible)
-        order = np.array([j * n + i for i in range(n) for j in range(m)] + [n * m])
-        mu = np.full(K, o.separation_margin_mm)
-        mu[order[(n - 1) * m:]] = 0.0
-        return _Block(channel, seg, init, n, m, x, x0, lbx, ubx, Q, s2, hm2, g, lbg, ubg, J, q_fn, j_fn,
-                      order, mu, hess_info)
+            J = J - o.clearance_weight * ca.mtimes(smin, ds0.T)
+        return x, P, g, lbg, ubg, J
 
-    # -- separation ------------------------------------------------------------------------------------
+    # -- separation (see .pairs) -----------------------------------------------------------------------
     def _numeric(self, xs):
-        out = [blk.q_fn(x) for blk, x in zip(self.blocks, xs)]
-        return ([np.asarray(q).T for q, _, _ in out], [np.asarray(v).ravel() for _, v, _ in out],
-                [np.asarray(v).ravel() for _, _, v in out])
+        out = [blk.numeric(x) for blk, x in zip(self.blocks, xs)]
+        return [q for q, _, _ in out], [s for _, s, _ in out], [h for _, _, h in out]
 
     def _req_bound(self) -> float:
-        """An upper bound on any separation requirement (mm)."""
-        s2 = 2 * (self.o.max_piece_length_mm / self.o.checks_per_piece) ** 2  # (a node: two sub-intervals)
-        sag = (s2 + OUT_CHORD_MM ** 2) * self.kmax / 8
-        return float(np.sqrt((self.D_sep + self.o.separation_margin_mm + 2 * sag
-                              + self.Fsag.max(initial=0.0)) ** 2 + s2 / 2))
+        return requirement_bound(self)
 
     def pairs_at(self, xs, extra: float):
-        """Trust regions and the separation pairs near ``xs``.
-
-        Each node gets the trust radius ``max(trust_region_mm, (d - R - 2 b) / 2)`` with ``d`` a lower bound on
-        the distance of its pieces' check points to the other channels, ``R`` the largest separation
-        requirement and ``b`` the largest change of an arc's bulge: nodes far from everything may move far,
-        without meeting anything. A check point and a fixed chord (a check point of another channel) form a
-        pair when they are within ``R + b + extra`` (``R + 2 b + extra``). Returns (fixed pairs, moving
-        pairs, per-block node trust radii (n,))."""
-        qs, _, _ = self._numeric(xs)
-        o = self.o
-        R = self._req_bound()
-        # an interior check point moves at most as far as its piece's nodes plus the change of the arc's
-        # bulge (<= h_max^2 kappa_max / 8); a pair of them twice that
-        b2 = 2 * o.max_piece_length_mm ** 2 * self.kmax / 8
-        nb = len(qs)
-        fhalf = 0.5 * np.linalg.norm(self.F1 - self.F0, axis=1)
-        fmid = 0.5 * (self.F0 + self.F1)
-        trees = [cKDTree(q) for q in qs]
-        # lower bound on each check point's distance to anything of the other channels
-        dlow = []
-        for a, q in enumerate(qs):
-            d = np.full(len(q), np.inf)
-            other = self.Fown != a
-            if other.any():
-                dd, _ = cKDTree(fmid[other]).query(q)
-                d = np.minimum(d, dd - fhalf[other].max())
-            for bb in range(nb):
-                if bb != a:
-                    d = np.minimum(d, trees[bb].query(q)[0])
-            dlow.append(d)
-        trusts, ptrust = [], []
-        for blk, d in zip(self.blocks, dlow):
-            n, m = blk.n, blk.m
-            piece = np.append(np.tile(np.arange(n), m), n - 1)  # piece of each check-point column
-            dp = np.full(n, np.inf)
-            np.minimum.at(dp, piece, d)
-            np.minimum.at(dp, np.arange(n - 1), d[1:n])  # each piece also ends at the next node
-            dn = np.minimum(dp, np.concatenate([[np.inf], dp[:-1]]))  # node j: pieces j - 1 and j
-            tr = np.maximum(o.trust_region_mm, np.where(np.isfinite(dn), (dn - R - b2) / 2, np.inf))
-            tr = np.minimum(tr, TRUST_RADIUS_CAP_MM)
-            trusts.append(tr)
-            pt = np.maximum(tr, np.append(tr[1:], 0.0))[piece]  # (the end node is fixed)
-            pt[-1] = 0.0
-            ptrust.append(pt)
-        fixed, moving = [], []
-        if len(self.F0):
-            tree = cKDTree(fmid)
-            for a, q in enumerate(qs):
-                lim = np.full(len(q) - 1, R + b2 / 2 + extra)  # (the end node is fixed)
-                cand = tree.query_ball_point(q[:-1], lim + fhalf.max())
-                kk = np.repeat(np.arange(len(cand)), [len(c) for c in cand])
-                ff = np.fromiter((f for c in cand for f in c), dtype=int, count=len(kk))
-                keep = self.Fown[ff] != a
-                kk, ff = kk[keep], ff[keep]
-                d = _point_segment_distance(q[kk], self.F0[ff], self.F1[ff])
-                keep = d <= lim[kk]
-                order = np.lexsort((ff[keep], kk[keep]))
-                fixed += [(a, int(k), int(f)) for k, f in zip(kk[keep][order], ff[keep][order])]
-        for a in range(nb):
-            for bb in range(a + 1, nb):
-                B = self.blocks[bb]
-                c0, c1 = qs[bb][B.order[:-1]], qs[bb][B.order[1:]]
-                half = 0.5 * np.linalg.norm(c1 - c0, axis=1)
-                lim = R + b2 + extra
-                cand = cKDTree(0.5 * (c0 + c1)).query_ball_point(qs[a], lim + half.max())
-                for k, cs in enumerate(cand):
-                    if not cs:
-                        continue
-                    cs = np.asarray(sorted(cs))
-                    d = _point_segment_distance(np.repeat(qs[a][k][None], len(cs), 0), c0[cs], c1[cs])
-                    moving += [(a, k, bb, int(t)) for t in cs[d <= lim]]
-        return fixed, moving, trusts
+        """Trust regions and the separation pairs near ``xs`` (:func:`.pairs.pairs_at`)."""
+        return pairs_at(self, xs, extra)
 
     def pair_values(self, xs, fixed, moving) -> np.ndarray:
         """The separation constraints ``fixed`` + ``moving`` evaluated at ``xs`` (>= 0: satisfied)."""
-        qs, s2, hm2 = self._numeric(xs)
-        kq = self.kmax / 8
-        out_sag = OUT_CHORD_MM ** 2 * kq
-        out = []
-        for a, k, f in fixed:
-            d = _point_segment_distance(qs[a][k][None], self.F0[f][None], self.F1[f][None])[0]
-            base = self.D_sep + self.blocks[a].mu[k] + out_sag + self.Fsag[f]
-            out.append(d * d - ((base + s2[a][k] * kq) ** 2 + s2[a][k] / 4))
-        for a, k, b, t in moving:
-            B = self.blocks[b]
-            i0, i1 = B.order[t], B.order[t + 1]
-            d = _point_segment_distance(qs[a][k][None], qs[b][i0][None], qs[b][i1][None])[0]
-            sb = hm2[b][t // B.m]
-            base = self.D_sep + min(self.blocks[a].mu[k], B.mu[i1]) + 2 * out_sag
-            out.append(d * d - ((base + (s2[a][k] + sb) * kq) ** 2 + s2[a][k] / 4))
-        return np.asarray(out)
-
-    def _pair_constraints(self, fixed, moving):
-        """Separation constraints (SX, vectorised) with a check point ``a`` (sub-interval ``s_a``, sagitta
-        ``sag_a`` including the output chords'): to a fixed chord ``c`` (deviating ``<= sag_c`` from its
-        axis) or a chord between consecutive check points of another channel in the program (``sag_c`` = its
-        arc's sagitta + the output chords'), ``dist(a, c)^2 >= (D + mu + sag_a + sag_c)^2 + s_a^2 / 4``
-        (node-to-segment, C1 in the points). Checking one channel's check points against the other's chords
-        bounds the distance between the two curves, so each pair of channels is constrained one way."""
-        ca = self.ca
-        kq = self.kmax / 8
-        out_sag = OUT_CHORD_MM ** 2 * kq
-        blocks = self.blocks
-        Qall = ca.horzcat(*[blk.Q for blk in blocks])
-        s2all = ca.horzcat(*[blk.s2 for blk in blocks])
-        offs = np.cumsum([0] + [blk.Q.shape[1] for blk in blocks])
-        mu_all = np.concatenate([blk.mu for blk in blocks])
-        out = []
-        if fixed:
-            ia = [int(offs[a] + k) for a, k, _ in fixed]
-            ff = np.array([f for _, _, f in fixed])
-            A = Qall[:, ia]
-            sa = s2all[ia]
-            d2 = _casadi_segment_d2(ca, A, ca.DM(self.F0[ff].T), ca.DM(self.F1[ff].T))
-            base = ca.DM((self.D_sep + mu_all[ia] + out_sag + self.Fsag[ff])[None, :])
-            out.append(ca.vec(d2 - ((base + sa * kq) ** 2 + sa / 4)))
-        if moving:
-            hm2all = ca.horzcat(*[blk.hm2 for blk in blocks])
-            poffs = np.cumsum([0] + [blk.n for blk in blocks])
-            ia = [int(offs[a] + k) for a, k, _, _ in moving]
-            i0 = [int(offs[b] + blocks[b].order[t]) for _, _, b, t in moving]
-            i1 = [int(offs[b] + blocks[b].order[t + 1]) for _, _, b, t in moving]
-            pc = [int(poffs[b] + t // blocks[b].m) for _, _, b, t in moving]
-            mub = np.array([blocks[b].mu[blocks[b].order[t + 1]] for _, _, b, t in moving])
-            sa, sb = s2all[ia], hm2all[pc]
-            d2 = _casadi_segment_d2(ca, Qall[:, ia], Qall[:, i0], Qall[:, i1])
-            base = ca.DM((self.D_sep + np.minimum(mu_all[ia], mub) + 2 * out_sag)[None, :])
-            out.append(ca.vec(d2 - ((base + (sa + sb) * kq) ** 2 + sa / 4)))
-        return out
-
-    def _hess_own(self, x):
-        """The Hessian of the objective and the blocks' own constraints (upper triangle), as a function of
-        (x, lam_f, lam_g_own): CasADi's AD for everything but the interpolant, whose second derivatives enter
-        as one 3 x 3 block per check point (from one mapped value/gradient/Hessian call); AD through a mapped
-        interpolant costs one map call per colour of the Hessian."""
-        ca, o = self.ca, self.o
-        n_g = sum(int(sum(len(v) for v in blk.lbg)) for blk in self.blocks)
-        lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", n_g)
-        L = 0
-        rows, cols, vals = [], [], []
-        g0, x0 = 0, 0
-        cap, eps, w = o.clearance_cap_mm, o.clearance_smooth_mm, o.clearance_weight
-        for blk in self.blocks:
-            hi = blk.hess_info
-            K, nb_g = hi["K"], int(sum(len(v) for v in blk.lbg))
-            c0 = g0 + hi["clr_g0"]
-            g_blk = ca.vertcat(*blk.g)
-            # every own constraint but the clearance, whose interpolant part is added by hand below
-            idx = [i for i in range(nb_g) if not c0 - g0 <= i < c0 - g0 + K]
-            L = L + lam_f * hi["J_rest"] + ca.dot(lam_g[[g0 + i for i in idx]], g_blk[idx])
-            lam_c = lam_g[c0:c0 + K]
-            L = L + ca.dot(lam_c, ca.vec(hi["clr_rest"]))
-            F, G, Hs = self.grid.gh.map(K - 1)(blk.Q[:, :K - 1])
-            a = F - self.R_clear
-            r = ca.sqrt((a - cap) ** 2 + eps ** 2)
-            d1 = 0.5 * (1 - (a - cap) / r)  # smin'
-            d2 = -0.5 * eps ** 2 / r ** 3  # smin''
-            wk = w * ca.DM(hi["ds0"][:K - 1]).T
-            c = lam_c[:K - 1].T - lam_f * wk * d1
-            e = -lam_f * wk * d2
-            for k in range(K - 1):
-                v0 = x0 + int(hi["var0"][k])
-                for i in range(3):
-                    for j in range(i, 3):
-                        rows.append(v0 + i), cols.append(v0 + j)
-                        vals.append(c[k] * Hs[3 * j + i, k] + e[k] * G[i, k] * G[j, k])
-            g0 += nb_g
-            x0 += blk.x.shape[0]
-        H = ca.triu(ca.hessian(L, x)[0])
-        nx = x.shape[0]
-        H = H + ca.SX.triplet(rows, cols, ca.vertcat(*vals), nx, nx)
-        return ca.Function("hess_own", [x, lam_f, lam_g], [H])
-
-    def _derivatives(self, x, c_par, g_own, f):
-        """Derivative functions of the parts that stay the same in every round (built once)."""
-        ca = self.ca
-        p0 = ca.SX.sym("p", c_par.shape[0])  # (the objective does not depend on the trust centres)
-        return {"grad_f": ca.Function("grad_f", [x, p0], [f, ca.gradient(f, x)], ["x", "p"], ["f", "grad_f_x"]),
-                "jac_own": ca.Function("jac_own", [x], [g_own, ca.jacobian(g_own, x)]),
-                "hess_own": self._hess_own(x), "f": ca.Function("f", [x], [f]),
-                "g_own": ca.Function("g_own", [x], [g_own])}
-
-    def _round_nlp(self, x, c_par, d, g_round):
-        """The NLP of one round (MX): the fixed parts' derivative functions plus those of this round's trust
-        region and separation constraints (``g_round``, SX in x and the centre parameter)."""
-        ca = self.ca
-        lam = ca.SX.sym("lam", g_round.shape[0])
-        jac_r = ca.Function("jac_r", [x, c_par], [g_round, ca.jacobian(g_round, x)])
-        hess_r = ca.Function("hess_r", [x, c_par, lam], [ca.triu(ca.hessian(ca.dot(lam, g_round), x)[0])])
-        xm, pm = ca.MX.sym("x", x.shape[0]), ca.MX.sym("p", c_par.shape[0])
-        lfm = ca.MX.sym("lam_f")
-        n_own = d["g_own"].size1_out(0)
-        lgm = ca.MX.sym("lam_g", n_own + g_round.shape[0])
-        g_o, J_o = d["jac_own"](xm)
-        g_r, J_r = jac_r(xm, pm)
-        jac_g = ca.Function("jac_g", [xm, pm], [ca.vertcat(g_o, g_r), ca.vertcat(J_o, J_r)], ["x", "p"],
-                            ["g", "jac_g_x"])
-        H = d["hess_own"](xm, lfm, lgm[:n_own]) + hess_r(xm, pm, lgm[n_own:])
-        hess_lag = ca.Function("hess_lag", [xm, pm, lfm, lgm], [H], ["x", "p", "lam_f", "lam_g"],
-                               ["triu_hess_gamma_x_x"])
-        g_fn = ca.Function("g_r", [x, c_par], [g_round])
-        nlp = {"x": xm, "p": pm, "f": d["f"](xm), "g": ca.vertcat(d["g_own"](xm), g_fn(xm, pm))}
-        return nlp, {"grad_f": d["grad_f"], "jac_g": jac_g, "hess_lag": hess_lag}
-
+        return pair_values(self, xs, fixed, moving)
 
     # -- the program ------------------------------------------------------------------------------------
+    def moving_point_index(self) -> np.ndarray:
+        """Indices into x of the moving check points' coordinates (every block's K - 1 points, point after
+        point): the interpolant's input."""
+        out = []
+        for blk, off in zip(self.blocks, self.x_offsets):
+            q, _, _, _ = blk.point_vars(np.arange(blk.K - 1))
+            out.append(off + q.ravel())
+        return np.concatenate(out)
+
     def assemble(self) -> Assembly:
         """All variables, the objective, the blocks' own constraints, the trust-region constraints
         ``|p_i - c_i|^2 <= r_i^2`` on every node (the centres ``c`` a parameter) and the derivative functions of
-        the parts that stay the same in every round."""
+        the parts that stay the same in every round (one channel: shared by the programs of one shape through
+        the grid's cache, the channel's constants a parameter)."""
         ca = self.ca
-        x = ca.vertcat(*[blk.x for blk in self.blocks])
-        J = self.blocks[0].J
-        for blk in self.blocks[1:]:
-            J = J + blk.J
-        g_own = [e for blk in self.blocks for e in blk.g]
-        lbg_own = np.concatenate([a for blk in self.blocks for a in blk.lbg])
-        ubg_own = np.concatenate([a for blk in self.blocks for a in blk.ubg])
+        n_pts = [blk.K - 1 for blk in self.blocks]
+        N = int(sum(n_pts))
+        ip = ca.SX.sym("ip", 10 * N)
+        qs = ca.SX.sym("qs", 3 * N)
+        csts = [self.block_constants(blk) for blk in self.blocks]
+        cst = ca.SX.sym("cst", int(sum(len(c) for c in csts)))
+        F, G, H6, Qs = ip[:N].T, ip[N:4 * N].reshape((3, N)), ip[4 * N:].reshape((6, N)), qs.reshape((3, N))
+        ipm = ca.vertcat(F, G, H6)
+        xs, g_own, lbg, ubg, g_tr, shares = [], [], [], [], [], []
+        c_par = ca.SX.sym("c", 3 * self.n_nodes)
+        off, poff, coff = 0, 0, 0
+        for blk, k, cb in zip(self.blocks, n_pts, csts):
+            x, P, g, lo, hi, Jb = self._block_sx(blk, ipm[:, off:off + k], Qs[:, off:off + k],
+                                                 cst[coff:coff + len(cb)])
+            xs.append(x), g_own.extend(g), lbg.extend(lo), ubg.extend(hi), shares.append(Jb)
+            g_tr.append(ca.vec(ca.sum1((P - c_par[poff:poff + 3 * blk.n].reshape((3, blk.n))) ** 2)))
+            off += k
+            poff += 3 * blk.n
+            coff += len(cb)
+        entry = self.case.entry
+        key = (tuple(self._block_key(b) for b in self.blocks), self.o, self.kmax, self.R_clear,
+               tuple(np.asarray(entry.center_mm, dtype=float)), tuple(np.asarray(entry.inward, dtype=float)),
+               float(entry.radius_mm), float(self.case.channel.max_entry_angle_deg))
+        fns = self.grid.programs.get(key) if len(self.blocks) == 1 else None
+        if fns is None:
+            x = ca.vertcat(*xs)
+            J = shares[0]
+            for Jb in shares[1:]:
+                J = J + Jb
+            g = ca.vertcat(*g_own, *g_tr)
+            lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
+            Hl = ca.triu(ca.hessian(lam_f * J + ca.dot(lam_g, g), x)[0])
+            a = [x, c_par, ip, qs, cst]
+            fns = {"f": ca.Function("f", a, [J]), "grad_f": ca.Function("grad_f", a, [J, ca.gradient(J, x)]),
+                   "g": ca.Function("g", a, [g]), "jac_g": ca.Function("jac_g", a, [g, ca.jacobian(g, x)]),
+                   "hess": ca.Function("hess_own", a + [lam_f, lam_g], [Hl]),
+                   "shares": ca.Function("shares", a, [ca.vertcat(*shares)])}
+            if len(self.blocks) == 1:
+                self.grid.programs[key] = fns
+        nx = int(self.x_offsets[-1])
+        xm, pm = ca.MX.sym("x", nx), ca.MX.sym("p", c_par.shape[0])
+        qm = xm[self.moving_point_index().tolist()]
+        ipv = self.grid.callback(N)(qm)
+        ipv0 = self.grid.callback(N, derivatives=False)(qm)  # (f and g: values only)
+        cm = ca.DM(np.concatenate(csts))
         lbx = np.concatenate([b.lbx for b in self.blocks])
         ubx = np.concatenate([b.ubx for b in self.blocks])
-        c_par = ca.SX.sym("c", int(sum(3 * blk.n for blk in self.blocks)))
-        g_tr, off = [], 0
-        for blk in self.blocks:
-            Pb = blk.x[:3 * blk.n].reshape((3, blk.n))
-            g_tr.append(ca.vec(ca.sum1((Pb - c_par[off:off + 3 * blk.n].reshape((3, blk.n))) ** 2)))
-            off += 3 * blk.n
-        derivs = self._derivatives(x, c_par, ca.vertcat(*g_own), J)
-        return Assembly(x, c_par, g_tr, derivs, lbg_own, ubg_own, lbx, ubx)
+        return Assembly(fns, xm, pm, (xm, pm, ipv, qm, cm), (xm, pm, ipv0, qm, cm), np.concatenate(lbg),
+                        np.concatenate(ubg), lbx, ubx, self.n_nodes, np.concatenate(csts))
 
     def round_problem(self, asm: Assembly, fixed, moving):
         """The NLP of a round with the separation pairs ``fixed`` + ``moving`` (see :meth:`pairs_at`): returns
         (nlp dict, derivative functions for ``nlpsol``, the pairs' keys in constraint order)."""
         ca = self.ca
-        g_pairs = self._pair_constraints(fixed, moving)
+        fns, xm, pm = asm.fns, asm.xm, asm.pm
+        g_p, J_p, hess_p, keep = pair_terms(self, fixed, moving, xm)
+        self._round_callbacks = keep  # (CasADi calls them while this round's solver lives)
         keys = [("f",) + p for p in fixed] + [("m",) + p for p in moving]
-        nlp, funcs = self._round_nlp(asm.x, asm.c_par, asm.derivs, ca.vertcat(*asm.g_tr, *g_pairs))
+        n_base = asm.n_own + asm.n_tr
+        lfm, lgm = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", n_base + len(keys))
+        g_o, J_o = fns["jac_g"](*asm.args)
+        f_o, gr = fns["grad_f"](*asm.args)
+        H = fns["hess"](*asm.args, lfm, lgm[:n_base])
+        if keys:
+            H = H + hess_p(lgm[n_base:])
+        funcs = {"grad_f": ca.Function("grad_f", [xm, pm], [f_o, gr], ["x", "p"], ["f", "grad_f_x"]),
+                 "jac_g": ca.Function("jac_g", [xm, pm], [ca.vertcat(g_o, g_p), ca.vertcat(J_o, J_p)], ["x", "p"],
+                                      ["g", "jac_g_x"]),
+                 "hess_lag": ca.Function("hess_lag", [xm, pm, lfm, lgm], [H], ["x", "p", "lam_f", "lam_g"],
+                                         ["triu_hess_gamma_x_x"])}
+        nlp = {"x": xm, "p": pm, "f": fns["f"](*asm.args0), "g": ca.vertcat(fns["g"](*asm.args0), g_p)}
         return nlp, funcs, keys
 
     def centres(self, xs) -> np.ndarray:
@@ -650,11 +538,16 @@ class ChannelNLP:
 
     def split(self, xv: np.ndarray) -> list[np.ndarray]:
         """The column of all variables split into the blocks' points."""
-        return list(np.split(xv, np.cumsum([len(b.x0) for b in self.blocks])[:-1]))
+        return list(np.split(xv, self.x_offsets[1:-1]))
 
-    def objectives(self, xs) -> list[float]:
+    def objectives(self, asm: Assembly, xs) -> list[float]:
         """Each block's share of the objective at ``xs``."""
-        return [float(blk.j_fn(xb)) for blk, xb in zip(self.blocks, xs)]
+        xv = np.concatenate(xs)
+        q = xv[self.moving_point_index()]
+        F, G, H6 = self.grid.fgh(q.reshape(-1, 3))
+        ip = np.concatenate([F, G.ravel(), H6.ravel()])
+        return [float(v) for v in np.asarray(asm.fns["shares"](xv, np.zeros(3 * self.n_nodes), ip, q,
+                                                                  asm.constants)).ravel()]
 
     def channel_from(self, b: int, xv: np.ndarray) -> tuple[Channel, float]:
         """Exact arc pieces of block b at xv, as a Channel; and the largest continuity defect (mm)."""
@@ -663,7 +556,7 @@ class ChannelNLP:
         P = xv[:3 * n].reshape(n, 3)
         T = xv[3 * n:6 * n].reshape(n, 3)
         U = xv[6 * n:9 * n].reshape(n, 3) * self.kmax
-        H = xv[9 * n:]
+        H = xv[9 * n:10 * n]
         seg = blk.segment
         pieces, defect = [], 0.0
         for i in range(n):
@@ -685,4 +578,3 @@ class ChannelNLP:
         ch = make_channel(blk.channel.id, seg, [*pieces, straight], TOL.axis_spacing_mm - SAMPLE_SPACING_SLACK_MM,
                           origin="refined")
         return ch, defect
-

@@ -1,33 +1,29 @@
-"""Solving the refinement NLP (:mod:`.nlp`): the trust-region rounds, the sequential and joint drivers, and
-their results and stats.
+"""Solving the refinement NLP (:mod:`.nlp`) for one program: the trust-region rounds, the acceptance checks and
+the result of one channel (the drivers of a whole layout are in :mod:`.drivers`).
 
 * **Trust-region rounds** (:func:`solve`). Nodes stay within ``trust_region_mm`` of the round's start (more for
   nodes far from every other channel); pairs are those within the largest requirement + ``pair_reach_mm`` at
   the round's start; a round whose solution touches a trust radius (within ``TRUST_TOUCH_MM``), or violates a
   pair left out (all pairs are re-checked at the solution), starts another from there, warm-started
-  (``max_rounds``). A solver is rebuilt only when the pair set grows.
+  (``max_rounds``). A round's derivative functions are rebuilt only when the pair set grows (cheaply: no
+  symbolic work, :mod:`.pairs`); IPOPT gets its own solver each round (cold, then warm-started options).
 * **Acceptance.** A solution is used when its status is usable (optimal, acceptable, or stopped by a limit),
   IPOPT's largest constraint violation is at most ``ACCEPT_CONSTRAINT_VIOLATION``, the rebuilt arcs are
   continuous within ``ACCEPT_CONTINUITY_DEFECT_MM``, the channel passes
   :func:`jointopt.evaluate.verify_channels` and exact polyline distances to the other channels, and (with
   ``keep_length``) it is not longer than its seed. Otherwise the RRT channel is returned with
   ``replaced_by_rrt=True`` and the reason.
-* **Drivers** (:func:`refine_channels`): sequential (each channel against the current version of the others),
-  then optionally one joint program of all channels seeded with the sequential result.
 
 Statuses (:class:`~jointopt.status.Status`, IPOPT's codes through ``status.IPOPT``): ``optimal``,
 ``optimal_inaccurate`` (IPOPT's acceptable level), ``infeasible`` (IPOPT's infeasibility detection or a failed
 restoration), ``iteration_limit``, ``time_limit``, ``solver_error``. An iterate stopped by a limit is still used
 when it is feasible and passes verification. Several statuses combine with ``status.worst``.
-
-Measured (gyn1, 9 RRT channels, 2 shared cores): sequential refinement 26 s in all (0.7-9 s and 36-344 IPOPT
-iterations per channel), total length 609.3 -> 555.8 mm, none replaced. See ``RefineOptions.joint_max_pairs``
-for the joint program.
 """
 from __future__ import annotations
 
+import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -35,8 +31,7 @@ from ...evaluate import verify_channels
 from ...geometry import densify_polyline, frozen, polyline_polyline_distance
 from ...constants import TOL
 from ...records import Channel, DwellSegment
-from ...status import IPOPT, Status, from_backend, worst
-from .grid import ClearanceGrid
+from ...status import IPOPT, Status, from_backend
 from .nlp import ChannelNLP
 from .options import (ACCEPT_CONSTRAINT_VIOLATION, ACCEPT_CONTINUITY_DEFECT_MM, SEGMENT_MATCH_MM, TRUST_RADIUS_CAP_MM,
                       TRUST_TOUCH_MM, UNBOUNDED_TRUST_MM2, WARM_START_IPOPT, RefineOptions)
@@ -83,7 +78,27 @@ class RoundsOutcome:
         return _usable(self.status) and self.last_violation <= ACCEPT_CONSTRAINT_VIOLATION
 
 
+@dataclass(frozen=True, slots=True)
+class RoundTrace:
+    """What one round of :func:`solve` took from the fixed axes: the start ``xs``, the pairs (kept from round
+    to round) and trust radii found there, and, when the round's solution was checked against the pairs
+    left out, that solution and whether one of them was violated."""
+
+    xs: list
+    fixed: list
+    moving: list
+    trusts: list
+    solution: list | None = None
+    missing: bool | None = None
+
+
 # ------------------------------------------------------------------------------------------------ the rounds
+#: nlpsol options: IPOPT's own f, g and multipliers at the solution (CasADi's recomputation would need the
+#: derivatives of the numpy interpolant, and building it cost 50 ms per solver)
+_NLPSOL_OPTIONS = {"print_time": False, "error_on_fail": False, "calc_f": False, "calc_g": False,
+                   "calc_lam_x": False, "calc_lam_p": False, "no_nlp_grad": True}
+
+
 def _ipopt_options(o: RefineOptions, remaining_s: float, warm: bool) -> dict:
     ip = {"print_level": 0, "sb": "yes", "max_iter": int(o.max_iter), "tol": o.tol,
           "mumps_pivot_order": int(o.mumps_pivot_order), "constr_viol_tol": o.constr_viol_tol,
@@ -93,12 +108,16 @@ def _ipopt_options(o: RefineOptions, remaining_s: float, warm: bool) -> dict:
     return ip
 
 
-def solve(nlp: ChannelNLP, deadline: float) -> RoundsOutcome:
+def solve(nlp: ChannelNLP, deadline: float, trace: list | None = None) -> RoundsOutcome:
     """Solve ``nlp`` in trust-region rounds until ``deadline`` (``time.perf_counter()`` seconds). Every node
     stays within its trust radius of the round's start (a constraint whose centre is a parameter); the
     separation pairs are those near the round's start, and a round whose solution touches a trust radius, or
-    violates a pair left out, starts another from there, warm-started. A solver is rebuilt only when the pair
-    set grows."""
+    violates a pair left out, starts another from there, warm-started. The derivatives of a round are rebuilt
+    only when the pair set grows.
+
+    ``trace`` (a list) receives one :class:`RoundTrace` per round: everything the rounds took from the fixed
+    axes (the pairs, the trust radii, whether a pair left out was violated), so a result can be shown to be
+    the same for other fixed axes (:mod:`.parallel`)."""
     ca, o = nlp.ca, nlp.o
     xs = nlp.x0
     iters = 0
@@ -120,12 +139,13 @@ def solve(nlp: ChannelNLP, deadline: float) -> RoundsOutcome:
             fixed, moving = sorted(set(fixed) | add_f), sorted(set(moving) | add_m)
             n_pairs = len(fixed) + len(moving)
             problem = nlp.round_problem(asm, fixed, moving)
+        if trace is not None:
+            trace.append(RoundTrace(xs, fixed, moving, trusts))
         nlp_dict, funcs, keys = problem
         ip = _ipopt_options(o, remaining, warm is not None)
         ip.update(nlp.extra_ipopt)
         try:
-            solver = ca.nlpsol("refine", "ipopt", nlp_dict,
-                               {"print_time": False, "error_on_fail": False, "ipopt": ip, **funcs})
+            solver = ca.nlpsol("refine", "ipopt", nlp_dict, {**_NLPSOL_OPTIONS, "ipopt": ip, **funcs})
         except RuntimeError as exc:
             return RoundsOutcome(Status.SOLVER_ERROR, f"IPOPT setup failed: {str(exc).splitlines()[0][:200]}",
                                  iters, xs, None, last_violation, n_pairs)
@@ -161,6 +181,8 @@ def solve(nlp: ChannelNLP, deadline: float) -> RoundsOutcome:
         f2, m2, _ = nlp.pairs_at(xs, 0.0)
         miss_f, miss_m = sorted(set(f2) - set(fixed)), sorted(set(m2) - set(moving))
         missing = bool(np.any(nlp.pair_values(xs, miss_f, miss_m) < 0)) if (miss_f or miss_m) else False
+        if trace is not None:
+            trace[-1] = dataclasses.replace(trace[-1], solution=xs, missing=missing)
         if not touching and not missing:
             break
         if rnd + 1 == max(1, o.max_rounds):
@@ -169,7 +191,7 @@ def solve(nlp: ChannelNLP, deadline: float) -> RoundsOutcome:
                 status, reason = Status.ITERATION_LIMIT, reason + "; a separation pair left out is violated"
         lam_g = np.asarray(sol["lam_g"]).ravel()
         warm = (np.asarray(sol["lam_x"]).ravel(), lam_g[:n_own], dict(zip(keys, lam_g[n_own + n_tr:])))
-    return RoundsOutcome(status, reason, iters, xs, nlp.objectives(xs), last_violation, n_pairs)
+    return RoundsOutcome(status, reason, iters, xs, nlp.objectives(asm, xs), last_violation, n_pairs)
 
 
 # ------------------------------------------------------------------------------------------------ checks
@@ -190,6 +212,12 @@ def _segment_for(channel: Channel, segment: DwellSegment | None) -> DwellSegment
 def _verify(case, channels: list[Channel], other_axes) -> list[str]:
     """verify_channels on ``channels`` together, plus their separation from the fixed ``other_axes``."""
     viol, _ = verify_channels(case, channels)
+    return viol + _separation_violations(case, channels, other_axes)
+
+
+def _separation_violations(case, channels: list[Channel], other_axes) -> list[str]:
+    """The channels' separation from the fixed ``other_axes`` (exact polyline distances)."""
+    viol = []
     sep = case.channel.separation_mm - TOL.verify_distance_mm
     for c in channels:
         for j, ax in enumerate(other_axes):
@@ -226,7 +254,18 @@ def refine_channel(case, env, channel: Channel, segment: DwellSegment | None, ot
     return _refine_one(case, env, channel, seg, other_axes, options, None, t0)
 
 
-def _refine_one(case, env, channel, seg, other_axes, options, grid, t0) -> RefineResult:
+@dataclass
+class ProgramTrace:
+    """What refining one channel took from the other channels' axes: the rounds (:class:`RoundTrace`) and,
+    when the result was verified, its separation violations against those axes."""
+
+    rounds: list = field(default_factory=list)
+    verified: Channel | None = None  # the refined channel that was verified (None: not verified)
+    separation: list | None = None
+
+
+def _refine_one(case, env, channel, seg, other_axes, options, grid, t0,
+                trace: ProgramTrace | None = None) -> RefineResult:
     other_axes = [np.asarray(a, dtype=float) for a in other_axes]
     try:
         nlp = ChannelNLP(case, env, [channel], [seg], other_axes, options, grid)
@@ -235,19 +274,25 @@ def _refine_one(case, env, channel, seg, other_axes, options, grid, t0) -> Refin
         return RefineResult(channel, Status.SOLVER_ERROR, f"cannot refine: {exc}; kept the RRT path", 0,
                             time.perf_counter() - t0, float("nan"), channel.length_mm, channel.length_mm, c0,
                             True, c0)
-    out = solve(nlp, t0 + options.time_limit_s)
-    return _result(case, env, nlp, out, channel, other_axes, t0)
+    out = solve(nlp, t0 + options.time_limit_s, None if trace is None else trace.rounds)
+    return _result(case, env, nlp, out, channel, other_axes, t0, trace)
 
 
-def _result(case, env, nlp: ChannelNLP, out: RoundsOutcome, channel, other_axes, t0) -> RefineResult:
+def _result(case, env, nlp: ChannelNLP, out: RoundsOutcome, channel, other_axes, t0,
+            trace: ProgramTrace | None = None) -> RefineResult:
     L0 = channel.length_mm
     c0 = _grid_min(env, channel)
     obj = float("nan") if out.objectives is None else out.objectives[0]
     status, reason = out.status, out.reason
     if out.accepted:
         ch, defect = nlp.channel_from(0, out.xs[0])
-        viol = ([f"continuity defect {defect:.2e} mm"] if defect > ACCEPT_CONTINUITY_DEFECT_MM
-                else _verify(case, [ch], other_axes))
+        if defect > ACCEPT_CONTINUITY_DEFECT_MM:
+            viol = [f"continuity defect {defect:.2e} mm"]
+        else:
+            sep = _separation_violations(case, [ch], other_axes)
+            viol = verify_channels(case, [ch])[0] + sep
+            if trace is not None:
+                trace.verified, trace.separation = ch, sep
         if not viol and nlp.o.keep_length and ch.length_mm > L0:
             # (within the solver's tolerance of the length bound: the RRT path was already as short)
             reason = (f"{reason}; refined length {ch.length_mm:.7f} mm is not below the RRT's {L0:.7f} mm; kept "
@@ -264,135 +309,4 @@ def _result(case, env, nlp: ChannelNLP, out: RoundsOutcome, channel, other_axes,
     return RefineResult(channel, status, reason, out.iterations, time.perf_counter() - t0, obj, L0, L0, c0, True, c0)
 
 
-# ------------------------------------------------------------------------------------------------ all channels
-def refine_channels(case, env, channels, segments=None, *, options: RefineOptions = RefineOptions(),
-                    joint: bool = True, fixed_axes=()) -> tuple[list[RefineResult], dict]:
-    """Refine every channel; ``fixed_axes`` ((k, 3) polylines: the guides) stay as they are and every refined
-    channel keeps ``separation_mm`` from them.
-
-    Sequential refinement refines the channels in order, each against the current version of all the others
-    (so every step keeps the whole set valid). With ``joint``, one NLP with all channels and every pairwise
-    separation follows, seeded (``options.joint_seed = "sequential"``) with the sequential result, which is
-    then also the fallback when the joint program fails or its result does not verify; with ``"rrt"`` the
-    joint program starts from the RRT paths and the sequential pass runs only as the fallback.
-
-    channels : sequence of Channel; segments : their dwell segments (matched by ``segment_id``; None = read
-    them from the channels). Returns the per-channel results (same order) and stats: ``mode`` ("joint" or
-    "sequential": whose channels are returned), ``time_s``, ``status`` (a Status: the worst of the returned
-    channels'), ``iterations`` (all programs), ``replaced`` (channels left on their RRT path),
-    ``initial_length_mm`` / ``final_length_mm`` (sums), ``notes`` (one line per channel kept on its RRT path,
-    and why), and per stage ``sequential_*`` / ``joint_*`` (``time_s``, ``iterations``, ``length_mm``,
-    ``status``, ``reason``; ``joint_status`` is None when the joint program was skipped).
-
-    The joint program is skipped when it would start with more than ``options.joint_max_pairs`` separation
-    pairs (see there); on gyn1 it is, and the sequential result is returned.
-    """
-    t0 = time.perf_counter()
-    channels = list(channels)
-    by_id = {} if segments is None else {s.id: s for s in segments}
-    segs = [_segment_for(c, by_id.get(c.segment_id)) for c in channels]
-    stats: dict = {"channels": len(channels)}
-    if not channels:
-        return [], {**stats, "mode": "joint" if joint else "sequential", "time_s": 0.0, "status": Status.OPTIMAL,
-                    "iterations": 0, "replaced": 0, "initial_length_mm": 0.0, "final_length_mm": 0.0,
-                    "notes": []}
-    # one interpolant for every program on these channels (its derivatives are built once)
-    grid = ClearanceGrid(env, [np.asarray(c.axis_mm) for c in channels], options)
-    use_joint = joint and len(channels) > 1
-    seq = None
-    fixed_axes = [np.asarray(a, dtype=float) for a in fixed_axes]
-    if not use_joint or options.joint_seed == "sequential":
-        seq = _sequential(case, env, channels, segs, options, grid, stats, fixed_axes)
-    if use_joint:
-        tj = time.perf_counter()
-        seeds = [r.channel for r in seq] if seq is not None else channels
-        seed_rrt = [r.replaced_by_rrt for r in seq] if seq is not None else [True] * len(channels)
-        results, status, reason, iters = _joint(case, env, seeds, seed_rrt, channels, segs, options, grid, tj,
-                                                fixed_axes)
-        stats.update(joint_time_s=time.perf_counter() - tj, joint_iterations=iters)
-        if results is not None:
-            stats.update(joint_status=results[0].status, joint_reason=results[0].reason,
-                         joint_length_mm=float(sum(r.final_length_mm for r in results)))
-            return results, _stats(stats, "joint", results, t0)
-        stats.update(joint_status=status, joint_reason=reason)
-        if seq is None:
-            seq = _sequential(case, env, channels, segs, options, grid, stats, fixed_axes)
-    return seq, _stats(stats, "sequential", seq, t0)
-
-
-def _sequential(case, env, channels, segs, options, grid, stats, fixed_axes=()) -> list[RefineResult]:
-    ts = time.perf_counter()
-    results = []
-    current = list(channels)
-    for i in range(len(channels)):
-        others = [c.axis_mm for j, c in enumerate(current) if j != i] + list(fixed_axes)
-        r = _refine_one(case, env, channels[i], segs[i], others, options, grid, time.perf_counter())
-        results.append(r)
-        current[i] = r.channel
-    stats.update(sequential_time_s=time.perf_counter() - ts,
-                 sequential_iterations=int(sum(r.iterations for r in results)),
-                 sequential_length_mm=float(sum(r.final_length_mm for r in results)),
-                 sequential_status=worst(r.status for r in results))
-    return results
-
-
-def _joint(case, env, seeds, seed_rrt, rrt, segs, options, grid, t0, fixed_axes=()):
-    """The joint program from ``seeds``; returns (results, status, "", iterations), or (None, status,
-    "status: reason", iterations) when it failed (status None: skipped). A channel whose joint result fails
-    verification on its own keeps its seed (when the set then verifies)."""
-    try:
-        nlp = ChannelNLP(case, env, seeds, segs, list(fixed_axes), options, grid)
-    except ValueError as exc:
-        return None, Status.SOLVER_ERROR, f"solver_error: cannot refine: {exc}", 0
-    f0, m0, _ = nlp.pairs_at(nlp.x0, options.pair_reach_mm)
-    if len(f0) + len(m0) > options.joint_max_pairs:
-        return None, None, (f"skipped: the joint program would start with {len(f0) + len(m0)} separation pairs "
-                            f"(> joint_max_pairs = {options.joint_max_pairs})"), 0
-    out = solve(nlp, t0 + options.time_limit_s)
-    status, reason, iters = out.status, out.reason, out.iterations
-    if not out.accepted:
-        return None, status, f"{status.value}: {reason}", iters
-    built = [nlp.channel_from(b, out.xs[b]) for b in range(len(seeds))]
-    defect = max(d for _, d in built)
-    if defect > ACCEPT_CONTINUITY_DEFECT_MM:
-        return None, Status.SOLVER_ERROR, f"solver_error: {reason}; continuity defect {defect:.2e} mm", iters
-    new = [c for c, _ in built]
-    viol = _verify(case, new, fixed_axes)
-    # channels that fail on their own, or (with keep_length) came out longer than their seed, keep the seed
-    longer = {b for b, c in enumerate(new) if options.keep_length and c.length_mm > seeds[b].length_mm}
-    kept = set()
-    if viol or longer:
-        kept = longer | {b for b, c in enumerate(new) if _verify(case, [c], fixed_axes)}
-        final = [seeds[b] if b in kept else c for b, c in enumerate(new)]
-        viol_final = _verify(case, final, fixed_axes)
-        if viol_final or (viol and not kept):
-            first = (viol_final or viol)[0]
-            return None, status, f"{status.value}: {reason}; joint result failed verification ({first})", iters
-        new = final
-    dt = time.perf_counter() - t0
-    results = []
-    for b, ch in enumerate(rrt):
-        c0 = _grid_min(env, ch)
-        why = reason if b not in kept else f"{reason}; joint result failed verification or was not shorter, kept " \
-                                           "the seed"
-        on_rrt = b in kept and seed_rrt[b]
-        if on_rrt:
-            why += " (the RRT path)"
-        results.append(RefineResult(new[b], status, why, iters, dt, out.objectives[b], ch.length_mm,
-                                    new[b].length_mm, _grid_min(env, new[b]), on_rrt, c0))
-    return results, status, "", iters
-
-
-def _stats(stats, mode, results, t0) -> dict:
-    notes = [f"channel {r.channel.id}: refinement {r.status}; kept the RRT path ({r.reason})"
-             for r in results if r.replaced_by_rrt]
-    return {**stats, "mode": mode, "time_s": time.perf_counter() - t0,
-            "status": worst(r.status for r in results),
-            "iterations": int(stats.get("sequential_iterations", 0) + stats.get("joint_iterations", 0)),
-            "replaced": int(sum(r.replaced_by_rrt for r in results)),
-            "initial_length_mm": float(sum(r.initial_length_mm for r in results)),
-            "final_length_mm": float(sum(r.final_length_mm for r in results)),
-            "notes": notes}
-
-
-__all__ = ["RefineResult", "RoundsOutcome", "solve", "refine_channel", "refine_channels"]
+__all__ = ["RefineResult", "RoundsOutcome", "RoundTrace", "ProgramTrace", "solve", "refine_channel"]
