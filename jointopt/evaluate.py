@@ -58,15 +58,17 @@ class ChannelCheck:
     length_mm: float
 
 
-def verify_channels(case, channels, *, check_spacing_mm: float = VERIFY_SPACING_MM):
+def verify_channels(case, channels, *, check_spacing_mm: float = VERIFY_SPACING_MM, walls=None):
     """Re-check every geometric rule of the case format with exact mesh distances.
 
     channels : records with ``id``, ``axis_mm`` (k, 3) and ``dwell_positions_mm`` (d, 3): :class:`Channel`, or
     :class:`ChannelAxis` read back from a plan.
-    Returns ``(violations, checks)``: one line per violated rule, and per-channel measured values.
+    Returns ``(violations, checks)``: one line per violated rule, and per-channel measured values. ``walls``: the
+    case's wall model when the caller has it (``Environment.walls``, built by the same call), else built here.
     """
     ch = case.channel
-    walls = build_wall_model(case.implant, case.voids, case.entry, ch.clearance_mm)
+    if walls is None:
+        walls = build_wall_model(case.implant, case.voids, case.entry, ch.clearance_mm)
     entry = case.entry
     cos_alpha = np.cos(np.radians(ch.max_entry_angle_deg + TOL.verify_entry_angle_deg))
     viol: list[str] = []

@@ -130,14 +130,14 @@ def _joint(case, env, seeds, seed_rrt, rrt, segs, options, grid, t0, fixed_axes=
     if defect > ACCEPT_CONTINUITY_DEFECT_MM:
         return None, Status.SOLVER_ERROR, f"solver_error: {reason}; continuity defect {defect:.2e} mm", iters
     new = [c for c, _ in built]
-    viol = _verify(case, new, fixed_axes)
+    viol = _verify(case, new, fixed_axes, env.walls)
     # channels that fail on their own, or (with keep_length) came out longer than their seed, keep the seed
     longer = {b for b, c in enumerate(new) if options.keep_length and c.length_mm > seeds[b].length_mm}
     kept = set()
     if viol or longer:
-        kept = longer | {b for b, c in enumerate(new) if _verify(case, [c], fixed_axes)}
+        kept = longer | {b for b, c in enumerate(new) if _verify(case, [c], fixed_axes, env.walls)}
         final = [seeds[b] if b in kept else c for b, c in enumerate(new)]
-        viol_final = _verify(case, final, fixed_axes)
+        viol_final = _verify(case, final, fixed_axes, env.walls)
         if viol_final or (viol and not kept):
             first = (viol_final or viol)[0]
             return None, status, f"{status.value}: {reason}; joint result failed verification ({first})", iters

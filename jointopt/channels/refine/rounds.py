@@ -209,9 +209,9 @@ def _segment_for(channel: Channel, segment: DwellSegment | None) -> DwellSegment
     raise ValueError(f"channel {channel.id} does not end in dwell segment {segment.id}")
 
 
-def _verify(case, channels: list[Channel], other_axes) -> list[str]:
+def _verify(case, channels: list[Channel], other_axes, walls=None) -> list[str]:
     """verify_channels on ``channels`` together, plus their separation from the fixed ``other_axes``."""
-    viol, _ = verify_channels(case, channels)
+    viol, _ = verify_channels(case, channels, walls=walls)
     return viol + _separation_violations(case, channels, other_axes)
 
 
@@ -290,7 +290,7 @@ def _result(case, env, nlp: ChannelNLP, out: RoundsOutcome, channel, other_axes,
             viol = [f"continuity defect {defect:.2e} mm"]
         else:
             sep = _separation_violations(case, [ch], other_axes)
-            viol = verify_channels(case, [ch])[0] + sep
+            viol = verify_channels(case, [ch], walls=env.walls)[0] + sep
             if trace is not None:
                 trace.verified, trace.separation = ch, sep
         if not viol and nlp.o.keep_length and ch.length_mm > L0:
