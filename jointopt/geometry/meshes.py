@@ -250,6 +250,8 @@ def repair_slivers(vertices: np.ndarray, faces: np.ndarray, *, min_angle_deg: fl
     ``tolerance_mm``). Vertices keep their
     positions (a collapse removes one). Returns ``(vertices, faces, n_collapsed, n_flipped)``; the input arrays
     themselves when nothing changes."""
+    if not np.any(triangle_min_angles_deg(np.asarray(vertices, dtype=float), np.asarray(faces)) < min_angle_deg):
+        return vertices, faces, 0, 0  # nothing to repair: no half-edge map to build
     r = _SliverRepair(vertices, faces, min_angle_deg, tolerance_mm,
                       tolerance_mm if flip_tolerance_mm is None else flip_tolerance_mm)
     r.repair()
