@@ -20,7 +20,6 @@ from scipy.spatial import cKDTree
 
 from ..constants import ENTRY_EXEMPT_EXTRA_CLEARANCES, GRID_ERROR_SAFETY_FACTOR, OBSTACLE_SPACING_MM
 from ..geometry._trilinear import trilinear
-from ..parallel import fork_map, workers
 from ..records import EntryZone, MeshData
 
 _BIG = 1e3
@@ -195,19 +194,6 @@ def _unsigned(P, V, F, ub) -> np.ndarray:
     return np.where(np.isfinite(d), np.abs(d), ub)
 
 
-#: point queries above this count are split over the workers (a clearance grid; per-point results, so the same)
-PARALLEL_QUERY_POINTS = 100_000
-
-
-def _chunked(fn, P: np.ndarray) -> np.ndarray:
-    """``fn(P)`` for a per-point query, in contiguous chunks over :func:`jointopt.parallel.workers`."""
-    n = workers()
-    if n <= 1 or len(P) < PARALLEL_QUERY_POINTS:
-        return fn(P)
-    parts = np.array_split(np.arange(len(P)), n)
-    return np.concatenate(fork_map(lambda idx: fn(np.ascontiguousarray(P[idx])), parts))
-
-
 def _signed_bounded(P, V, F, B, grid_shape) -> np.ndarray:
     """Distance to a closed mesh, positive inside, exact within +-B, +-B beyond.
 
@@ -216,15 +202,12 @@ def _signed_bounded(P, V, F, B, grid_shape) -> np.ndarray:
     number does not depend on local normals. (libigl's own FAST_WINDING_NUMBER sign type also changes the
     bounded distances by up to 0.03 mm, so the distance stays the pseudonormal query's and only the sign is
     replaced.)"""
-    def bounded(Q):
-        return np.asarray(igl.signed_distance(Q, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
-                                              lower_bound=-B, upper_bound=B)[0], dtype=float)
-
-    d = -_chunked(bounded, P)
+    d, *_ = igl.signed_distance(P, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
+                                lower_bound=-B, upper_bound=B)
+    d = -np.asarray(d, dtype=float)
     near = np.isfinite(d)
     if near.any():
-        w = _chunked(lambda Q: np.asarray(igl.fast_winding_number(V, F, Q), dtype=float),
-                     np.ascontiguousarray(P[near]))
+        w = np.asarray(igl.fast_winding_number(V, F, np.ascontiguousarray(P[near])))
         d[near] = np.where(w > 0.5, np.abs(d[near]), -np.abs(d[near]))
     far = ~np.isfinite(d)
     if far.any():
