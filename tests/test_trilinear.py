@@ -36,3 +36,13 @@ def test_read_only_and_sliced_inputs():
     assert np.allclose(trilinear(V, c, -1.0), ndimage.map_coordinates(V, c, order=1, mode="constant", cval=-1.0),
                        rtol=1e-15, atol=1e-13)
     assert trilinear(V, c[:, :0], -1.0).shape == (0,)
+
+
+def test_points_in_mm_form_the_index_coordinates_as_numpy_does():
+    from jointopt.geometry._trilinear import trilinear_at
+
+    rng = np.random.default_rng(5)
+    V = rng.normal(size=(20, 25, 30))
+    origin, h = np.array([-12.3, 4.56, -7.0]), 0.75
+    P = origin + rng.uniform(-2, 32, (5000, 3)) * h
+    assert np.array_equal(trilinear_at(V, P, origin, h, -2.0), trilinear(V, ((P - origin) / h).T, -2.0))

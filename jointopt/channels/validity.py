@@ -19,7 +19,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..constants import ENTRY_EXEMPT_EXTRA_CLEARANCES, GRID_ERROR_SAFETY_FACTOR, OBSTACLE_SPACING_MM
-from ..geometry._trilinear import trilinear
+from ..geometry._trilinear import trilinear_at
 from ..records import EntryZone, MeshData
 
 _BIG = 1e3
@@ -119,8 +119,7 @@ class ClearanceField:
 
     def __call__(self, points_mm: np.ndarray) -> np.ndarray:
         """Trilinear lookup (``map_coordinates(order=1, mode="constant")``, bit for bit; outside: -band)."""
-        idx = (np.atleast_2d(points_mm) - self.origin_mm) / self.spacing_mm
-        return trilinear(self.values_mm, idx.T, -self.band_mm)
+        return trilinear_at(self.values_mm, points_mm, self.origin_mm, self.spacing_mm, -self.band_mm)
 
     @property
     def bounds_mm(self) -> np.ndarray:
