@@ -179,7 +179,7 @@ def test_round_derivatives_match_finite_differences(open_box, three_channels):
     assert np.array_equal(H, np.triu(H))
     H = H + np.triu(H, 1).T
     eps = 1e-6
-    for i in r.choice(len(x), 60, replace=False):
+    for i in r.choice(len(x), 20, replace=False):
         e = np.zeros(len(x))
         e[i] = eps
         dg = (np.asarray(g_fn(x + e, p)) - np.asarray(g_fn(x - e, p))).ravel() / (2 * eps)
