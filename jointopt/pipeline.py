@@ -28,6 +28,7 @@ from .report.outdir import OutputTarget, check_target, staged_output
 from .report.printable import (CHANNELS_STL, IMPLANT_3MF, IMPLANT_STL, build_printable, check_written, print_orientation,
                                printed_axis, write_printable)
 from .channels import build_environment
+from .parallel import Background
 from .channels.guides import plan_guides
 from .channels.layout import plan_layout
 from .channels.baselines import plan_linear, plan_ring
@@ -121,8 +122,14 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
     if method == "optimized":
         plan["selection"] = sel_record
         plan["refinement"] = refine_record
-    printable = None
+    printable = implant_job = None
     if method in PRINTED:
+        printed = [printed_axis(c.axis_mm, c.exit_mm) for c in layout.channels]
+        # the printable implant depends on the layout only: built in a second process beside verify, coverage
+        # and dose (in this one when there is one worker); its stage time is the wait for it
+        implant_job = Background(lambda: build_printable(case.implant.to_trimesh(), printed,
+                                                         case.channel.diameter_mm, entry=case.entry,
+                                                         wall_mm=case.channel.wall_mm))
         with timer.stage("verify"):
             viol, checks = verify_channels(case, layout.channels)
         by_id = {c.channel_id: c for c in checks}
@@ -130,10 +137,6 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
             if c["id"] in by_id:
                 c["min_clearance_mm"] = by_id[c["id"]].min_clearance_mm
         plan["verification"] = {"passed": not viol, "violations": viol}
-        with timer.stage("implant"):
-            printed = [printed_axis(c.axis_mm, c.exit_mm) for c in layout.channels]
-            printable = build_printable(case.implant.to_trimesh(), printed, case.channel.diameter_mm,
-                                        entry=case.entry, wall_mm=case.channel.wall_mm)
     else:
         plan["verification"] = {"passed": None, "violations": [],
                                 "note": "applicator channels are not printed; the implant rules do not apply"}
@@ -146,6 +149,9 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
         if times is not None:
             for c, t in zip(plan["channels"], times):
                 c["dwell_times_s"] = [float(x) for x in t]
+    if implant_job is not None:
+        with timer.stage("implant"):
+            printable = implant_job.result()
     written = None
     with (staged_output(target) if target is not None else tempfile.TemporaryDirectory()) as stage:
         stage = Path(stage)
