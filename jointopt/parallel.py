@@ -25,21 +25,31 @@ MAX_WORKERS = 2
 _TASK: Callable | None = None
 
 
+def can_fork() -> bool:
+    """May this process have forked children? Not without ``fork``, and not in a daemonic process (a Dask or
+    pool worker)."""
+    return "fork" in mp.get_all_start_methods() and not mp.current_process().daemon
+
+
+def available_cpus() -> int:
+    """The CPUs this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
 def workers() -> int:
     """How many processes may work on one plan."""
+    if not can_fork():
+        return 1
     env = os.environ.get("JOINTOPT_WORKERS")
     if env:
         try:
             return max(1, int(env))
         except ValueError:
             return 1
-    if mp.current_process().daemon or "fork" not in mp.get_all_start_methods():
-        return 1
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        n = os.cpu_count() or 1
-    return max(1, min(MAX_WORKERS, n))
+    return max(1, min(MAX_WORKERS, available_cpus()))
 
 
 def _run(i: int):

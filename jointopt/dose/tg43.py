@@ -88,6 +88,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..parallel import available_cpus
 from .sources import DEFAULT_SOURCE, TG43Source, available_sources, get_source
 
 __all__ = [
@@ -251,11 +252,7 @@ def _n_threads() -> int:
             return max(1, int(env))
         except ValueError:
             raise ValueError(f"JOINTOPT_DOSE_THREADS must be an integer, got {env!r}") from None
-    try:
-        n = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - non-Linux
-        n = os.cpu_count() or 1
-    return max(1, min(8, n))
+    return max(1, min(8, available_cpus()))
 
 
 def _run_rows(m: int, n: int, job):

@@ -29,7 +29,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ...parallel import workers as project_workers
+from ...parallel import can_fork, workers as project_workers
 from .kernels import warm_up
 from .nlp import ChannelNLP
 from .rounds import ProgramTrace, _refine_one, _separation_violations
@@ -50,7 +50,7 @@ def workers_from_env() -> int:
     """The number of refinement processes: ``JOINTOPT_REFINE_WORKERS``, else the project's
     (:func:`jointopt.parallel.workers`: ``JOINTOPT_WORKERS``, else the CPUs available to this process, at most
     2); 1 without ``fork`` or in a daemon process (e.g. a Dask worker: it may not have children)."""
-    if "fork" not in multiprocessing.get_all_start_methods():  # pragma: no cover - not on Linux
+    if not can_fork():
         return 1
     value = os.environ.get(WORKERS_ENV, "").strip()
     if value:
@@ -62,7 +62,7 @@ def workers_from_env() -> int:
             raise ValueError(f"{WORKERS_ENV} must be a positive integer, got {value!r}")
     else:
         n = project_workers()
-    return 1 if multiprocessing.current_process().daemon else n
+    return n
 
 
 def _others(current, i, fixed_axes) -> list[np.ndarray]:
