@@ -22,6 +22,7 @@ import numpy as np
 
 from ..constants import (RRT_CHECK_SPACING_MM, RRT_ENTRY_CONNECT_ATTEMPTS, RRT_ENTRY_SAMPLE_PROBABILITY,
                          RRT_MAX_ITERATIONS, RRT_STEP_MM, RRT_TIME_LIMIT_S, TOL)
+from ..geometry._arcs_kernel import nearest_reachable
 from ..geometry import arc_states, frozen, normalize, perpendicular, reachability_distance, sample_arc, steer
 from ..records import ArcPiece, Channel, DwellSegment, EntryZone, PlanResult
 from ..status import Status
@@ -36,6 +37,13 @@ class ArcSpace:
 
     def distance(self, p_mm, t, q_mm) -> np.ndarray:
         return reachability_distance(p_mm, t, q_mm, self.min_bend_radius_mm)
+
+    def nearest(self, P_mm, T, n: int, q_mm) -> tuple[int, float]:
+        """The first of the states ``P_mm[:n], T[:n]`` nearest to ``q_mm`` by :meth:`distance` and that
+        distance (``(0, inf)`` when none reaches it)."""
+        i, d = nearest_reachable(P_mm, T, n, np.asarray(q_mm, dtype=np.float64),
+                                 1.0 / self.min_bend_radius_mm * (1 + 1e-12))
+        return int(i), float(d)
 
     def steer(self, p_mm, t, q_mm, max_length_mm: float = np.inf):
         """Arc from one state towards ``q``: (kappa, normal, length) or None when q is unreachable."""
@@ -112,9 +120,9 @@ class ArcRRT:
     def _sample_free(self, rng: np.random.Generator) -> np.ndarray | None:
         for _ in range(8):
             pts = self._lo + rng.random((64, 3)) * (self._hi - self._lo)
-            ok = self.validity.free_mask(pts)
-            if ok.any():
-                return pts[np.argmax(ok)]
+            k = self.validity.first_free(pts)
+            if k >= 0:
+                return pts[k]
         return None
 
     # -- planning --------------------------------------------------------------------------------------------
@@ -141,9 +149,8 @@ class ArcRRT:
             q = self._sample_entry(rng) if rng.random() < o.entry_sample_probability else self._sample_free(rng)
             if q is None:
                 continue
-            d = self.space.distance(tree.P[:tree.n], tree.T[:tree.n], q)
-            i = int(np.argmin(d))
-            if not np.isfinite(d[i]) or d[i] < 1e-6:
+            i, d_i = self.space.nearest(tree.P, tree.T, tree.n, q)
+            if not np.isfinite(d_i) or d_i < 1e-6:
                 continue
             arc = self.space.steer(tree.P[i], tree.T[i], q, o.step_mm)
             if arc is None:

@@ -16,11 +16,12 @@ import igl
 import numpy as np
 import trimesh
 from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from ..constants import ENTRY_EXEMPT_EXTRA_CLEARANCES, GRID_ERROR_SAFETY_FACTOR, OBSTACLE_SPACING_MM
 from ..geometry._trilinear import trilinear_at
 from ..records import EntryZone, MeshData
+from ._kernels import all_ok as _all_ok, build_grid as _build_grid, first_ok as _first_ok, mask as _mask
+from ._kernels import min_distance as _min_distance
 
 _BIG = 1e3
 
@@ -149,21 +150,24 @@ def build_clearance_field(walls: WallModel, *, spacing_mm: float, band_mm: float
 
 
 class ChannelObstacles:
-    """Axes of channels already placed (and reserved segments), as points at <= ``spacing_mm`` for KD queries.
+    """Axes of channels already placed (and reserved segments), as points at <= ``spacing_mm`` in a hash grid
+    (:mod:`._kernels`; built when first queried after a change).
 
     ``min_distance`` is a lower bound on the distance to the true polylines after the point-sampling
     correction sqrt(d^2 - (s/2)^2)."""
 
+    CELL_MM = 4.0  # about the separation queries' radius (separation + sampling correction + spacing)
+
     def __init__(self, spacing_mm: float = OBSTACLE_SPACING_MM):
         self.spacing_mm = spacing_mm
         self._chunks: list[np.ndarray] = []
-        self._tree: cKDTree | None = None
+        self._grid: tuple | None = None
 
     def add_polyline(self, polyline_mm: np.ndarray) -> None:
         from ..geometry import densify_polyline
 
         self._chunks.append(densify_polyline(np.asarray(polyline_mm, dtype=float), self.spacing_mm))
-        self._tree = cKDTree(np.vstack(self._chunks))
+        self._grid = None
 
     def copy_with(self, polyline_mm: np.ndarray | None) -> "ChannelObstacles":
         out = ChannelObstacles(self.spacing_mm)
@@ -171,19 +175,37 @@ class ChannelObstacles:
         if polyline_mm is not None:
             out.add_polyline(polyline_mm)
         else:
-            out._tree = self._tree
+            out._grid = self._grid
         return out
+
+    def grid(self) -> tuple:
+        """``(lo, dims, starts, points, cell_mm)`` of the hash grid (an empty grid without obstacles)."""
+        if self._grid is None:
+            if self._chunks:
+                P = np.vstack(self._chunks)
+                cell = self.CELL_MM
+                while np.prod(np.ceil(np.ptp(P, axis=0) / cell) + 3) > 4e6:  # a sparse, far-spread set
+                    cell *= 2
+                self._grid = (*_build_grid(P, cell), float(cell))
+            else:
+                self._grid = (np.zeros(3), np.ones(3, np.int64), np.zeros(2, np.int64), np.zeros((0, 3)), 1.0)
+        return self._grid
 
     def min_distance(self, points_mm: np.ndarray, *, upper_bound_mm: float = np.inf) -> np.ndarray:
         """Lower bound on the distance to the obstacle polylines; ``inf`` beyond ``upper_bound_mm`` (faster)."""
-        if self._tree is None:
-            return np.full(len(np.atleast_2d(points_mm)), np.inf)
-        d, _ = self._tree.query(np.atleast_2d(points_mm), distance_upper_bound=upper_bound_mm + self.spacing_mm)
-        return np.sqrt(np.maximum(d * d - (self.spacing_mm / 2) ** 2, 0.0))
+        P = np.ascontiguousarray(np.atleast_2d(points_mm), dtype=np.float64)
+        if self.empty:
+            return np.full(len(P), np.inf)
+        lo, dims, starts, pts, cell = self.grid()
+        radius = float(upper_bound_mm) + self.spacing_mm
+        if not np.isfinite(radius):
+            radius = float(np.linalg.norm(np.ptp(np.vstack([pts, P]), axis=0))) + 1.0
+        return _min_distance(P, lo, dims, starts, pts, cell, radius, (self.spacing_mm / 2) ** 2,
+                                     np.empty(len(P)))
 
     @property
     def empty(self) -> bool:
-        return self._tree is None
+        return not self._chunks
 
 
 def _unsigned(P, V, F, ub) -> np.ndarray:
@@ -270,28 +292,34 @@ class ValidityChecker:
                                margin_mm=self.margin_mm, obstacles=obstacles,
                                check_spacing_mm=self.check_spacing_mm)
 
+    def _args(self, h_min: float) -> tuple:
+        """The compiled kernels' arguments after the points (:mod:`._kernels`)."""
+        f = self.field
+        lo, dims, starts, pts, cell = self.obstacles.grid()
+        e = f.walls.entry
+        return (f.values_mm, f.origin_mm, f.spacing_mm, -f.band_mm, self._wall_req, e.center_mm, e.inward, h_min,
+                lo, dims, starts, pts, cell, self._sep_req + self.obstacles.spacing_mm,
+                (self.obstacles.spacing_mm / 2) ** 2, self._sep_req)
+
+    @staticmethod
+    def _points(points_mm) -> np.ndarray:
+        return np.ascontiguousarray(np.atleast_2d(points_mm), dtype=np.float64)
+
     def points_ok(self, points_mm: np.ndarray) -> bool:
-        if not np.all(self.field(points_mm) >= self._wall_req):
-            return False
-        if not np.all(self.field.walls.height_mm(points_mm) >= -1e-9):
-            return False
-        if self.obstacles.empty:
-            return True
-        return bool(np.all(self.obstacles.min_distance(points_mm, upper_bound_mm=self._sep_req) >= self._sep_req))
+        """Is every point valid? (grid clearance >= the wall requirement, on or above the base plane, separated
+        from the obstacles)"""
+        return bool(_all_ok(self._points(points_mm), *self._args(-1e-9)))
 
     def points_mask(self, points_mm: np.ndarray) -> np.ndarray:
         """Per-point validity (same rules as :meth:`points_ok`)."""
-        ok = (self.field(points_mm) >= self._wall_req) & (self.field.walls.height_mm(points_mm) >= -1e-9)
-        return self._separated(points_mm, ok)
-
-    def _separated(self, points_mm: np.ndarray, ok: np.ndarray) -> np.ndarray:
-        """``ok`` and far enough from the obstacle channels (queried only where ``ok``)."""
-        if not self.obstacles.empty and ok.any():
-            P = np.atleast_2d(points_mm)
-            ok[ok] = self.obstacles.min_distance(P[ok], upper_bound_mm=self._sep_req) >= self._sep_req
-        return ok
+        P = self._points(points_mm)
+        return _mask(P, *self._args(-1e-9), np.empty(len(P), dtype=np.bool_))
 
     def free_mask(self, points_mm: np.ndarray) -> np.ndarray:
-        """Which sample points lie in the free space (for RRT sampling)."""
-        ok = (self.field(points_mm) >= self._wall_req) & (self.field.walls.height_mm(points_mm) >= 0)
-        return self._separated(points_mm, ok)
+        """Which sample points lie in the free space (for RRT sampling: strictly on the base plane or above)."""
+        P = self._points(points_mm)
+        return _mask(P, *self._args(0.0), np.empty(len(P), dtype=np.bool_))
+
+    def first_free(self, points_mm: np.ndarray) -> int:
+        """Index of the first point :meth:`free_mask` accepts, -1 if none."""
+        return int(_first_ok(self._points(points_mm), *self._args(0.0)))

@@ -1,0 +1,111 @@
+"""The compiled validity queries (jointopt.channels._kernels, geometry._arcs_kernel) against the numpy and
+cKDTree computations they replaced, on random obstacles, points and trees: the same decisions and values."""
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial import cKDTree
+
+from jointopt.channels import ChannelObstacles
+from jointopt.geometry import densify_polyline, reachability_distance
+from jointopt.geometry._arcs_kernel import nearest_reachable
+
+
+def _reference_min_distance(chunks, points, upper_bound_mm, spacing_mm):
+    """The cKDTree version ChannelObstacles used before its hash grid."""
+    d, _ = cKDTree(np.vstack(chunks)).query(points, distance_upper_bound=upper_bound_mm + spacing_mm)
+    return np.sqrt(np.maximum(d * d - (spacing_mm / 2) ** 2, 0.0))
+
+
+def _random_polylines(rng, n_lines, spread_mm):
+    return [np.cumsum(rng.normal(0, 3.0, (int(rng.integers(2, 8)), 3)), axis=0) + rng.uniform(-spread_mm, spread_mm, 3)
+            for _ in range(n_lines)]
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_lines=st.integers(1, 6), spread=st.sampled_from([2.0, 20.0, 400.0]),
+       ub=st.sampled_from([0.5, 2.5, 3.7, 9.0, np.inf]))
+def test_min_distance_is_the_kd_tree_answer(seed, n_lines, spread, ub):
+    rng = np.random.default_rng(seed)
+    obs = ChannelObstacles(spacing_mm=0.25)
+    lines = _random_polylines(rng, n_lines, spread)
+    for pl in lines:
+        obs.add_polyline(pl)
+    chunks = [densify_polyline(pl, 0.25) for pl in lines]
+    allp = np.vstack(chunks)
+    # points near the obstacles, on them, and far outside the grid's box
+    pts = np.vstack([allp[rng.integers(0, len(allp), 40)] + rng.normal(0, 2.0, (40, 3)),
+                     allp[rng.integers(0, len(allp), 5)],
+                     rng.uniform(-3 * spread - 50, 3 * spread + 50, (20, 3))])
+    got = obs.min_distance(pts, upper_bound_mm=ub)
+    want = _reference_min_distance(chunks, pts, ub, 0.25)
+    assert np.array_equal(np.isinf(got), np.isinf(want))
+    fin = np.isfinite(want)
+    assert np.allclose(got[fin], want[fin], rtol=0, atol=1e-12)
+    # a copy shares the grid; adding to the copy does not change the original
+    cp = obs.copy_with(np.array([[0.0, 0, 0], [1.0, 1, 1]]))
+    assert np.array_equal(obs.min_distance(pts, upper_bound_mm=ub), got)
+    assert np.all(cp.min_distance(pts, upper_bound_mm=ub) <= got)
+
+
+def test_empty_obstacles_are_infinitely_far():
+    obs = ChannelObstacles()
+    assert obs.empty and np.all(np.isinf(obs.min_distance(np.zeros((3, 3)), upper_bound_mm=3.0)))
+
+
+def _reference_masks(checker, P):
+    """The numpy version of ValidityChecker.points_mask / free_mask."""
+    f = checker.field
+    wall = f(P) >= checker.wall_requirement_mm
+    h = f.walls.height_mm(P)
+    out = []
+    for hmin in (-1e-9, 0.0):
+        ok = wall & (h >= hmin)
+        if not checker.obstacles.empty and ok.any():
+            sep = np.hypot(checker.separation_mm, checker.check_spacing_mm / 2)
+            ok[ok] = checker.obstacles.min_distance(P[ok], upper_bound_mm=sep) >= sep
+        out.append(ok)
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n_lines=st.integers(0, 4))
+def test_checker_masks_are_the_numpy_rules(open_box, seed, n_lines):
+    case, env = open_box
+    rng = np.random.default_rng(seed)
+    obs = ChannelObstacles()
+    for _ in range(n_lines):
+        a, b = rng.uniform([-18, -18, 2], [18, 18, 58], (2, 3))
+        obs.add_polyline(np.array([a, b]))
+    checker = env.checker(obs, 0.25)
+    lo, hi = env.field.bounds_mm
+    P = np.vstack([lo + rng.random((300, 3)) * (hi - lo),
+                   rng.uniform([-20, -20, -0.5], [20, 20, 0.5], (50, 3)),   # across the base plane
+                   np.c_[rng.uniform(-5, 5, (10, 2)), np.zeros(10)]])  # on it
+    want_mask, want_free = _reference_masks(checker, P)
+    assert np.array_equal(checker.points_mask(P), want_mask)
+    assert np.array_equal(checker.free_mask(P), want_free)
+    for chunk in np.array_split(np.arange(len(P)), 37):
+        assert checker.points_ok(P[chunk]) == bool(want_mask[chunk].all())
+        first = checker.first_free(P[chunk])
+        assert first == (int(np.argmax(want_free[chunk])) if want_free[chunk].any() else -1)
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 300), r_min=st.sampled_from([5.0, 10.0, 30.0]))
+def test_nearest_reachable_is_the_argmin_of_the_reachability_distance(seed, n, r_min):
+    rng = np.random.default_rng(seed)
+    P = rng.uniform(-30, 30, (n + 5, 3))
+    T = rng.normal(size=(n + 5, 3))
+    T /= np.linalg.norm(T, axis=1)[:, None]
+    P[: n // 3] = P[0]  # ties: repeated states
+    T[: n // 3] = T[0]
+    for q in (rng.uniform(-30, 30, 3), P[min(1, n - 1)] + 1e-9 * T[min(1, n - 1)], P[0] + 4.0 * T[0]):
+        d = reachability_distance(P[:n], T[:n], q, r_min)
+        i, di = nearest_reachable(P, T, n, q, 1.0 / r_min * (1 + 1e-12))
+        if np.isfinite(d).any():
+            # the same node and distance (to the last bits: the sums' order is numpy's, which numpy may change)
+            assert d[i] <= d.min() * (1 + 1e-13) and abs(di - d[i]) <= 1e-13 * d[i]
+        else:
+            assert np.isinf(di)
