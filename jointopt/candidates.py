@@ -25,6 +25,7 @@ from scipy.spatial import cKDTree
 
 from .constants import TIP_TO_FIRST_DWELL_MM
 from .geometry import dwell_positions_on_segment, frozen, normalize, segment_segment_distance
+from ._candidates_kernel import run_along
 from .records import DwellSegment
 
 
@@ -228,26 +229,12 @@ def has_exit(p_mm, t, checker, min_bend_radius_mm: float, *, length_mm: float = 
 
 
 def _run_along(reps, free, si, d, tol, w, max_len):
-    """Free voxels near the line through reps[si] along d, as the contiguous run (gaps <= 1.5 w) around si."""
-    rel = reps[free] - reps[si]
-    s = rel @ d
-    perp = np.linalg.norm(rel - s[:, None] * d, axis=1)
-    near = perp <= tol
-    if not near.any():
+    """Free voxels near the line through reps[si] along d, as the contiguous run (gaps <= 1.5 w) around si
+    (compiled: :mod:`jointopt._candidates_kernel`)."""
+    members, s_lo, s_hi = run_along(reps, free, int(si), d, float(tol), float(w), float(max_len))
+    if len(members) == 0:
         return None
-    idx = free[near]
-    s = s[near]
-    order = np.argsort(s)
-    s = s[order]
-    idx = idx[order]
-    k0 = int(np.searchsorted(s, 0.0))
-    k0 = min(max(k0, 0), len(s) - 1)
-    lo = hi = k0
-    while lo > 0 and s[lo] - s[lo - 1] <= 1.5 * w and s[hi] - s[lo - 1] <= max_len:
-        lo -= 1
-    while hi < len(s) - 1 and s[hi + 1] - s[hi] <= 1.5 * w and s[hi + 1] - s[lo] <= max_len:
-        hi += 1
-    return idx[lo:hi + 1], s[lo], s[hi], reps[si]
+    return members, s_lo, s_hi, reps[si]
 
 
 def _fit_segment(points, d, min_len, max_len):

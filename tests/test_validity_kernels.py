@@ -109,3 +109,43 @@ def test_nearest_reachable_is_the_argmin_of_the_reachability_distance(seed, n, r
             assert d[i] <= d.min() * (1 + 1e-13) and abs(di - d[i]) <= 1e-13 * d[i]
         else:
             assert np.isinf(di)
+
+
+def _reference_run_along(reps, free, si, d, tol, w, max_len):
+    """The numpy version of jointopt.candidates._run_along (with a stable sort)."""
+    rel = reps[free] - reps[si]
+    s = rel @ d
+    perp = np.linalg.norm(rel - s[:, None] * d, axis=1)
+    near = perp <= tol
+    if not near.any():
+        return None
+    idx, s = free[near], s[near]
+    order = np.argsort(s, kind="stable")
+    s, idx = s[order], idx[order]
+    k0 = min(max(int(np.searchsorted(s, 0.0)), 0), len(s) - 1)
+    lo = hi = k0
+    while lo > 0 and s[lo] - s[lo - 1] <= 1.5 * w and s[hi] - s[lo - 1] <= max_len:
+        lo -= 1
+    while hi < len(s) - 1 and s[hi + 1] - s[hi] <= 1.5 * w and s[hi + 1] - s[lo] <= max_len:
+        hi += 1
+    return idx[lo:hi + 1], s[lo], s[hi]
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 400), tol=st.sampled_from([0.5, 2.5, 6.0]))
+def test_candidate_runs_are_the_numpy_runs(seed, n, tol):
+    from jointopt.candidates import _run_along
+
+    rng = np.random.default_rng(seed)
+    reps = rng.uniform(-20, 20, (n, 3))
+    reps[rng.random(n) < 0.2] = np.round(reps[0])  # repeated points: ties in s
+    free = np.sort(rng.choice(n, size=int(rng.integers(1, n + 1)), replace=False)).astype(np.int64)
+    si = int(free[rng.integers(len(free))])
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    got = _run_along(reps, free, si, d, tol, 2.5, 40.0)
+    want = _reference_run_along(reps, free, si, d, tol, 2.5, 40.0)
+    assert (got is None) == (want is None)
+    if got is not None:
+        assert np.array_equal(got[0], want[0])
+        assert np.isclose(got[1], want[1], rtol=0, atol=1e-12) and np.isclose(got[2], want[2], rtol=0, atol=1e-12)
