@@ -149,3 +149,39 @@ def test_candidate_runs_are_the_numpy_runs(seed, n, tol):
     if got is not None:
         assert np.array_equal(got[0], want[0])
         assert np.isclose(got[1], want[1], rtol=0, atol=1e-12) and np.isclose(got[2], want[2], rtol=0, atol=1e-12)
+
+
+def _grid(walls, spacing_mm):
+    lo = walls.implant_vertices.min(axis=0) - 2 * spacing_mm
+    hi = walls.implant_vertices.max(axis=0) + 2 * spacing_mm
+    shape = tuple(int(x) for x in np.ceil((hi - lo) / spacing_mm).astype(int) + 1)
+    axes = [lo[i] + spacing_mm * np.arange(shape[i]) for i in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3), shape
+
+
+def test_grid_sign_is_every_nodes_own_winding_number(open_box, monkeypatch):
+    """The clearance grid asks the winding number only near the surface and once per region elsewhere; the
+    grid equals the one where every node asks it (the fallback), here and on a mesh with a hole, where the audit
+    must see the disagreement and fall back."""
+    import igl
+
+    from jointopt.channels import validity
+
+    case, env = open_box
+    walls = env.walls
+    P, shape = _grid(walls, 1.5)
+    new = walls.clearance_mm(P, band_mm=4.0, grid_shape=shape)
+    monkeypatch.setattr(validity, "_grid_inside", lambda *a: None)
+    old = walls.clearance_mm(P, band_mm=4.0, grid_shape=shape)
+    monkeypatch.undo()
+    assert np.array_equal(new, old) and (new > 0).any() and (new < 0).any()
+    # every node's own winding number, directly
+    V, F = walls.implant_vertices, walls.implant_faces
+    w = np.asarray(igl.fast_winding_number(V, F, P)) > 0.5
+    d = np.abs(np.asarray(igl.signed_distance(P, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)[0]))
+    assert np.array_equal(validity._grid_inside(P, V, F, np.where(d <= 4.0, d, np.inf), shape), w)
+    # a box with its top removed is not closed: propagated signs disagree with the nodes' own; None (fall back)
+    top = np.nonzero(V[F].mean(axis=1)[:, 2] > V[:, 2].max() - 1e-6)[0]
+    F_open = np.delete(F, top, axis=0)
+    d_open = np.abs(np.asarray(igl.signed_distance(P, V, F_open, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)[0]))
+    assert validity._grid_inside(P, V, F_open, np.where(d_open <= 4.0, d_open, np.inf), shape) is None

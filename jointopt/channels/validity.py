@@ -222,11 +222,16 @@ def _signed_bounded(P, V, F, B, grid_shape) -> np.ndarray:
     booleans leave, pseudonormal signs flip (a measured grid error of 3.8 mm on one such implant); the winding
     number does not depend on local normals. (libigl's own FAST_WINDING_NUMBER sign type also changes the
     bounded distances by up to 0.03 mm, so the distance stays the pseudonormal query's and only the sign is
-    replaced.)"""
+    replaced.) On a grid the sign is asked of the winding number only where it can change: see
+    :func:`_grid_inside`."""
     d, *_ = igl.signed_distance(P, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_PSEUDONORMAL,
                                 lower_bound=-B, upper_bound=B)
     d = -np.asarray(d, dtype=float)
     near = np.isfinite(d)
+    if grid_shape is not None:
+        inside = _grid_inside(P, V, F, np.abs(d), grid_shape)
+        if inside is not None:
+            return np.where(near, np.where(inside, np.abs(d), -np.abs(d)), np.where(inside, B, -B))
     if near.any():
         w = np.asarray(igl.fast_winding_number(V, F, np.ascontiguousarray(P[near])))
         d[near] = np.where(w > 0.5, np.abs(d[near]), -np.abs(d[near]))
@@ -238,6 +243,44 @@ def _signed_bounded(P, V, F, B, grid_shape) -> np.ndarray:
             w = np.asarray(igl.fast_winding_number(V, F, P[far]))
             d[far] = np.where(w > 0.5, B, -B)
     return d
+
+
+_SIGN_AUDIT_NODES = 2000  # confident grid nodes whose propagated sign is checked against their own winding number
+
+
+def _grid_inside(P, V, F, dist, shape) -> np.ndarray | None:
+    """Inside (winding number > 1/2) at every node of a C-ordered grid, asking the winding number only near the
+    surface.
+
+    A grid edge of length h cannot cross the surface when either end is farther than h from it (a crossing point
+    would be within h of both ends), so the nodes farther than the longest edge from the surface (``dist``: the
+    exact unsigned distance, inf beyond the band) have one sign per connected region: it is read at the region's
+    node farthest from the surface. The nodes within h get their own winding number. ``_SIGN_AUDIT_NODES`` nodes
+    spread over the regions are checked against their own winding number; on any disagreement (a mesh that is
+    not closed) returns None and the caller asks every node."""
+    n = len(P)
+    strides = (shape[1] * shape[2], shape[2], 1)
+    h = max(float(np.linalg.norm(P[k] - P[0])) for k in strides if k < n)
+    unsure = dist <= h
+    labels, n_regions = ndimage.label(~unsure.reshape(shape))
+    labels = labels.reshape(-1)
+    inside = np.zeros(n, dtype=bool)
+    if unsure.any():
+        inside[unsure] = np.asarray(igl.fast_winding_number(V, F, np.ascontiguousarray(P[unsure]))) > 0.5
+    if n_regions:
+        sure = np.nonzero(~unsure)[0]
+        lab = labels[sure]
+        order = np.argsort(-np.minimum(dist[sure], 1e300), kind="stable")  # farthest from the surface first
+        _, first = np.unique(lab[order], return_index=True)
+        rep = sure[order[first]]
+        audit = sure[np.linspace(0, len(sure) - 1, min(_SIGN_AUDIT_NODES, len(sure))).astype(np.int64)]
+        w = np.asarray(igl.fast_winding_number(V, F, np.ascontiguousarray(P[np.concatenate([rep, audit])]))) > 0.5
+        region_inside = np.zeros(n_regions + 1, dtype=bool)
+        region_inside[labels[rep]] = w[:len(rep)]
+        inside[sure] = region_inside[lab]
+        if not np.array_equal(inside[audit], w[len(rep):]):
+            return None
+    return inside
 
 
 def _flood_sign(d: np.ndarray, far: np.ndarray, shape) -> np.ndarray:
