@@ -185,3 +185,36 @@ def test_grid_sign_is_every_nodes_own_winding_number(open_box, monkeypatch):
     F_open = np.delete(F, top, axis=0)
     d_open = np.abs(np.asarray(igl.signed_distance(P, V, F_open, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)[0]))
     assert validity._grid_inside(P, V, F_open, np.where(d_open <= 4.0, d_open, np.inf), shape) is None
+
+
+def _reference_sample_arc(p, t, normal, kappa, length, spacing):
+    """The numpy version of geometry.sample_arc."""
+    from jointopt.geometry import arc_states
+
+    n = max(1, int(np.ceil(length / spacing - 1e-9)))
+    return arc_states(p, t, normal, kappa, np.linspace(0.0, length, n + 1))
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), kappa=st.sampled_from([0.0, 1e-9, 5e-7, 2e-6, 0.01, 0.1]),
+       length=st.sampled_from([0.0, 1e-7, 0.25, 3.3, 6.0, 40.0]), spacing=st.sampled_from([0.1, 0.25, 1.0]))
+def test_compiled_arc_sampling_and_steering_are_numpys(seed, kappa, length, spacing):
+    from jointopt.channels.rrt import ArcSpace
+    from jointopt.geometry import any_perpendicular, sample_arc, steer
+
+    rng = np.random.default_rng(seed)
+    p = rng.uniform(-30, 30, 3)
+    t = rng.normal(size=3)
+    t /= np.linalg.norm(t)
+    nrm = any_perpendicular(t[None])[0]
+    got = sample_arc(p, t, nrm, kappa, length, spacing)
+    want = _reference_sample_arc(p, t, nrm, kappa, length, spacing)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+    space = ArcSpace(10.0)
+    for q in (rng.uniform(-30, 30, 3), p + 5.0 * t, p - 5.0 * t, p + 3.0 * nrm):
+        k, th, ln, nn = (x[0] for x in steer(p[None], t[None], q))
+        ok = th >= 0 and k <= (1 + 1e-12) / 10.0 and np.isfinite(ln)
+        arc = space.steer(p, t, q, 6.0)
+        assert (arc is None) == (not ok)
+        if arc is not None:
+            assert arc[0] == k and arc[2] == min(ln, 6.0) and np.array_equal(arc[1], nn)

@@ -22,8 +22,8 @@ import numpy as np
 
 from ..constants import (RRT_CHECK_SPACING_MM, RRT_ENTRY_CONNECT_ATTEMPTS, RRT_ENTRY_SAMPLE_PROBABILITY,
                          RRT_MAX_ITERATIONS, RRT_STEP_MM, RRT_TIME_LIMIT_S, TOL)
-from ..geometry._arcs_kernel import nearest_reachable
-from ..geometry import arc_states, frozen, normalize, perpendicular, reachability_distance, sample_arc, steer
+from ..geometry._arcs_kernel import nearest_reachable, steer_one
+from ..geometry import any_perpendicular, arc_states, frozen, normalize, perpendicular, reachability_distance, sample_arc
 from ..records import ArcPiece, Channel, DwellSegment, EntryZone, PlanResult
 from ..status import Status
 from .validity import ValidityChecker
@@ -46,11 +46,17 @@ class ArcSpace:
         return int(i), float(d)
 
     def steer(self, p_mm, t, q_mm, max_length_mm: float = np.inf):
-        """Arc from one state towards ``q``: (kappa, normal, length) or None when q is unreachable."""
-        kappa, theta, length, normal = steer(p_mm[None], t[None], q_mm)
-        if not (theta[0] >= 0 and kappa[0] <= (1 + 1e-12) / self.min_bend_radius_mm and np.isfinite(length[0])):
+        """Arc from one state towards ``q``: (kappa, normal, length) or None when q is unreachable (compiled
+        :func:`geometry.steer` for one state)."""
+        kappa, theta, length, n0, n1, n2, straight = steer_one(_f64(p_mm), _f64(t), _f64(q_mm))
+        if not (theta >= 0 and kappa <= (1 + 1e-12) / self.min_bend_radius_mm and np.isfinite(length)):
             return None
-        return float(kappa[0]), normal[0], float(min(length[0], max_length_mm))
+        normal = any_perpendicular(np.asarray(t, dtype=float)[None])[0] if straight else np.array([n0, n1, n2])
+        return float(kappa), normal, float(min(length, max_length_mm))
+
+
+def _f64(v) -> np.ndarray:
+    return np.ascontiguousarray(v, dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)

@@ -14,7 +14,7 @@ import math
 import numpy as np
 from numba import njit
 
-from .arcs import _KAPPA_SERIES
+_KAPPA_SERIES = 1e-6  # below this curvature (1/mm) the series forms are used (arcs.py uses it too)
 
 
 @njit(cache=True, nogil=True)
@@ -45,3 +45,57 @@ def nearest_reachable(P, T, n, q, kappa_max):  # pragma: no cover - compiled
             best = length
             best_i = i
     return best_i, best
+
+
+@njit(cache=True, nogil=True)
+def steer_one(p, t, q):  # pragma: no cover - compiled
+    """:func:`arcs.steer` for one state: ``(kappa, theta, length, n0, n1, n2, straight)``; ``straight`` (b == 0)
+    leaves the normal to the caller (``any_perpendicular``)."""
+    d0 = q[0] - p[0]
+    d1 = q[1] - p[1]
+    d2 = q[2] - p[2]
+    a = (d0 * t[0] + d2 * t[2]) + d1 * t[1]
+    p0 = d0 - a * t[0]
+    p1 = d1 - a * t[1]
+    p2 = d2 - a * t[2]
+    b = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+    dist2 = a * a + b * b
+    kappa = 2.0 * b / dist2 if dist2 > 0 else 0.0
+    theta = math.atan2(a * kappa, 1.0 - b * kappa)
+    if kappa > _KAPPA_SERIES:
+        length = theta / kappa
+    else:
+        length = a / max(1.0 - b * kappa, 1e-300)
+    if not theta >= 0:
+        length = np.inf
+    bb = b if b > 0 else 1.0
+    return kappa, theta, length, p0 / bb, p1 / bb, p2 / bb, not (b > 0)
+
+
+@njit(cache=True, nogil=True)
+def sample_arc(p, t, normal, kappa, length, spacing):  # pragma: no cover - compiled
+    """:func:`arcs.sample_arc` (``np.linspace`` and :func:`arcs.arc_states`, operation for operation)."""
+    n = max(1, int(math.ceil(length / spacing - 1e-9)))
+    step = length / n
+    pts = np.empty((n + 1, 3))
+    tans = np.empty((n + 1, 3))
+    for i in range(n + 1):
+        if i == n:
+            s = length
+        elif step == 0:
+            s = i / n * length
+        else:
+            s = i * step + 0.0
+        ks = kappa * s
+        if kappa > _KAPPA_SERIES:
+            f_t = math.sin(ks) / kappa
+            f_n = (1.0 - math.cos(ks)) / kappa
+        else:
+            f_t = s * (1.0 - ks * ks / 6.0)
+            f_n = s * ks / 2.0 * (1.0 - ks * ks / 12.0)
+        c = math.cos(ks)
+        sn = math.sin(ks)
+        for j in range(3):
+            pts[i, j] = p[j] + f_t * t[j] + f_n * normal[j]
+            tans[i, j] = c * t[j] + sn * normal[j]
+    return pts, tans

@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._arcs_kernel import _KAPPA_SERIES  # below this curvature (1/mm) the series forms are used
+from ._arcs_kernel import sample_arc as _sample_arc_compiled
 from .vectors import any_perpendicular
 
-_KAPPA_SERIES = 1e-6  # below this curvature (1/mm) the series forms are used
 
 
 def steer(p_mm: np.ndarray, t: np.ndarray, q_mm: np.ndarray):
@@ -89,9 +90,16 @@ def arc_end(p_mm, t, normal, kappa: float, length_mm: float):
 
 
 def sample_arc(p_mm, t, normal, kappa: float, length_mm: float, spacing_mm: float):
-    """Points along an arc, both ends included, spacing <= ``spacing_mm``. Returns ``(points, tangents)``."""
-    n = max(1, int(np.ceil(length_mm / spacing_mm - 1e-9)))
-    return arc_states(p_mm, t, normal, kappa, np.linspace(0.0, length_mm, n + 1))
+    """Points along an arc, both ends included, spacing <= ``spacing_mm``. Returns ``(points, tangents)``.
+
+    Compiled (:func:`._arcs_kernel.sample_arc`): ``np.linspace(0, length, n + 1)`` and :func:`arc_states`,
+    operation for operation, without numpy's per-call overhead (the planners call this tens of thousands of
+    times per plan)."""
+    return _sample_arc_compiled(_vec3(p_mm), _vec3(t), _vec3(normal), float(kappa), float(length_mm), float(spacing_mm))
+
+
+def _vec3(v) -> np.ndarray:
+    return np.ascontiguousarray(v, dtype=np.float64).reshape(3)
 
 
 def _chords_and_angles(polyline_mm: np.ndarray):
