@@ -130,12 +130,31 @@ def rng():
     return np.random.default_rng(12345)
 
 
+#: the slowest modules' CPU seconds (``--durations=0``, 2026-12-17, this 2-core machine), only to start them first:
+#: xdist hands whole groups to the worker that is free, in collection order, so the long ones go first and the
+#: short ones fill the gaps at the end (longest-first scheduling); a module missing here just runs later
+SLOW_MODULES_S = {"test_needles": 45, "test_refine": 52, "test_dicom_import": 51, "test_clinical_dicom": 49,
+                  "test_compare": 46, "test_sweep": 40, "test_select": 37, "test_icis_gyn1": 30, "test_verify": 29,
+                  "test_dicom_cli": 25, "test_pipeline": 23, "test_guides": 17, "test_bench_script": 17,
+                  "test_refine_parallel": 13, "test_slicer": 12, "test_dose_stage": 11, "test_phantoms": 10,
+                  "test_report_html": 10}
+
+
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist (``-n 2 --dist loadgroup``, README's test command) every module runs on one worker, so
-    its module fixtures are built once; the tests that share the session's gyn1 compare run together."""
+    its module fixtures are built once; the tests that share the session's gyn1 compare run together. The groups
+    are ordered longest first (``SLOW_MODULES_S``), each keeping its tests' order."""
+    groups = []
     for item in items:
         group = "gyn1_compare" if "gyn1_compare" in getattr(item, "fixturenames", ()) else item.module.__name__
         item.add_marker(pytest.mark.xdist_group(group))
+        groups.append(group)
+    weight: dict[str, float] = {}
+    for item, group in zip(items, groups):
+        mod = item.module.__name__.rsplit(".", 1)[-1]
+        weight[group] = max(weight.get(group, 0.0), float(SLOW_MODULES_S.get(mod, 0.0)))
+    order = sorted(range(len(items)), key=lambda k: (-weight[groups[k]], k))
+    items[:] = [items[k] for k in order]
 
 
 @pytest.fixture(scope="session")

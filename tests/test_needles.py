@@ -24,10 +24,12 @@ from jointopt.testing import phantoms
 ICIS = {"max_needles": 6, "max_depth_mm": 40, "oar_margin_mm": 5, "separation_mm": 5, "max_exit_angle_deg": 45}
 
 
-def _plans(tmp, make):
+def _plans(tmp, make, *, implant_only: bool = True):
+    """(case with needles, the implant-only plan (None unless ``implant_only``), the plan with needles, its
+    directory)."""
     path = make(tmp)
     doc = yaml.safe_load(path.read_text())
-    implant_only, _ = solve(load_case(path), method="optimized", out_dir=tmp / "implant_only")
+    implant_only = solve(load_case(path), method="optimized", out_dir=tmp / "implant_only")[0] if implant_only else None
     doc["interstitial"] = dict(ICIS)
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     case = load_case(path)
@@ -42,7 +44,7 @@ def parametrial(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def blocked(tmp_path_factory):
-    return _plans(tmp_path_factory.mktemp("blocked"), phantoms.write_blocked_case)
+    return _plans(tmp_path_factory.mktemp("blocked"), phantoms.write_blocked_case, implant_only=False)
 
 
 def _needles(plan):
@@ -85,7 +87,7 @@ def test_every_needle_keeps_its_rules(parametrial):
 
 @pytest.mark.slow
 def test_the_oar_margin_binds_when_an_oar_blocks_the_way(blocked):
-    case, implant_only, icis, _ = blocked
+    case, _, icis, _ = blocked
     assert icis["dose"]["targets"]["parametrium"]["V100"] >= 90.0
     ureter = next(o for o in case.oars if o.name == "ureter")
     V, F = np.asarray(ureter.mesh.vertices_mm, float), np.asarray(ureter.mesh.faces, np.int64)

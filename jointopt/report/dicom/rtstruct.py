@@ -8,7 +8,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pydicom.dataelem import RawDataElement
 from pydicom.dataset import Dataset
+from pydicom.tag import Tag
 
 from ...dicom.common import ds_list
 from ...dicom.slicing import slice_mesh
@@ -76,11 +78,19 @@ def contour_offsets_mm(rois, spacing_mm: float) -> np.ndarray:
     return (np.arange(k0, k1 + 1) + 0.5) * spacing_mm
 
 
+_CONTOUR_DATA = Tag(0x3006, 0x0050)
+
+
 def _contour(geometric_type: str, points_mm: np.ndarray) -> Dataset:
     c = Dataset()
     c.ContourGeometricType = geometric_type
     c.NumberOfContourPoints = len(points_mm)
-    c.ContourData = ds_list(np.asarray(points_mm, dtype=float).reshape(-1), COORD_SIG)
+    # ContourData as the encoded value (DS strings from ds(), backslash-separated, space-padded to even length, as
+    # pydicom writes them): pydicom would otherwise build and re-validate one DSfloat per number (~6 us each; a
+    # clinical structure set has ~600 000 of them). Read or written, the element is the same.
+    text = "\\".join(ds_list(np.asarray(points_mm, dtype=float).reshape(-1), COORD_SIG))
+    raw = (text + " " * (len(text) % 2)).encode("ascii")
+    c[_CONTOUR_DATA] = RawDataElement(_CONTOUR_DATA, "DS", len(raw), raw, 0, True, True)
     return c
 
 
