@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jointopt.dose.optimize import DoseProblem, optimize
 from jointopt.dose.optimize import lp_sequence as lps
@@ -168,3 +170,26 @@ def test_hard_lp_reports_the_solvers_status(monkeypatch):
     p = _random_problem(3, 4)
     out = lps._hard_lp(p, np.zeros(4), [np.zeros(30, bool), np.zeros(20, bool)], 1e-5)
     assert out is Status.TIME_LIMIT
+
+
+def _reference_hot_release(dose, vol, cap_cm3, strict):
+    order = np.argsort(-dose, kind="stable")
+    cum = np.cumsum(vol[order])
+    keep = cum < cap_cm3 * (1 - 1e-9) if strict else cum <= cap_cm3 * (1 + 1e-12)
+    return order[keep]
+
+
+@settings(max_examples=200, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 3000), cap=st.sampled_from([0.0, 0.004, 0.05, 2.0, 30.0, 1e9]),
+       ties=st.booleans(), strict=st.booleans(), uniform=st.booleans())
+def test_hot_release_is_the_full_sort(seed, n, cap, ties, strict, uniform):
+    """The partial selection releases exactly the points the full stable sort does (ties, caps, volumes)."""
+    from jointopt.dose.optimize.lp_sequence import _hot_release
+
+    rng = np.random.default_rng(seed)
+    dose = rng.gamma(2.0, 2.0, n)
+    if ties:
+        dose = np.round(dose, 1)
+    vol = np.full(n, 0.008) if uniform else rng.uniform(0.001, 0.01, n)
+    got = _hot_release(dose, vol, 1.0, cap, strict=strict)
+    assert np.array_equal(got, _reference_hot_release(dose, vol, cap, strict))

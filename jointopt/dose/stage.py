@@ -16,7 +16,7 @@ from ..status import Status
 from .dvh import coin, cumulative_dvh, oar_metrics, target_metrics
 from .optimize import DoseProblem, DoseStructure, LPWeights, SelectionOptions, optimize
 from .points import DosePoints, dose_points, subsample
-from .tg43 import dose_rate_matrix
+from .tg43 import dose_gy, dose_rate_matrix
 
 DVH_BINS = 200
 
@@ -110,8 +110,8 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[dict, li
         return base, None
     t = np.asarray(res.dwell_times_s, dtype=float)
     metrics_t, metrics_o, dvh = {}, {}, {}
-    body_rate = dose_rate_matrix(dp.body_points_mm, P, D, source=src, air_kerma_strength_U=sk)
-    body_dose = body_rate @ t
+    # the tissue sample's dose only (no matrix: it is the largest point set, and dwells with t = 0 are skipped)
+    body_dose = dose_gy(dp.body_points_mm, P, D, t, source=src, air_kerma_strength_U=sk)
     for name, kind, A, v in zip(dp.names, dp.kinds, rates, dp.voxel_cm3):
         d = A @ t
         if kind == "target":

@@ -123,10 +123,23 @@ class DVLPResult:
 def _hot_release(dose, vol, threshold, cap_cm3, *, strict: bool = False):
     """Indices of the hottest points whose total volume fits in ``cap_cm3`` (released from the hard cap).
     ``strict``: strictly less than ``cap_cm3`` -- for D2cc, because the dose-volume histogram's D2cc is the
-    dose of the point where the hottest volume reaches 2 cm^3, so 2 cm^3 above the limit already breaks it."""
-    order = np.argsort(-dose, kind="stable")
+    dose of the point where the hottest volume reaches 2 cm^3, so 2 cm^3 above the limit already breaks it.
+
+    The hottest-first order is the stable one (ties by index). No more than ``cap / min(vol)`` points can fit,
+    so when that is a small share of the points only the points at least as hot as the k-th hottest (ties
+    included) are sorted: the same first points in the same order, the same sums."""
+    limit = cap_cm3 * (1 - 1e-9) if strict else cap_cm3 * (1 + 1e-12)
+    n = len(dose)
+    vmin = float(vol.min()) if n else 0.0
+    k = int(min(n, limit // vmin + 2)) if vmin > 0 and np.isfinite(limit) else n
+    if 0 < k < n // 4:
+        kth = np.partition(dose, n - k)[n - k]  # the k-th largest dose
+        cand = np.flatnonzero(dose >= kth)
+        order = cand[np.argsort(-dose[cand], kind="stable")]
+    else:
+        order = np.argsort(-dose, kind="stable")
     cum = np.cumsum(vol[order])
-    keep = cum < cap_cm3 * (1 - 1e-9) if strict else cum <= cap_cm3 * (1 + 1e-12)
+    keep = cum < limit if strict else cum <= limit
     return order[keep]
 
 
