@@ -86,11 +86,17 @@ def _contour(geometric_type: str, points_mm: np.ndarray) -> Dataset:
     c.ContourGeometricType = geometric_type
     c.NumberOfContourPoints = len(points_mm)
     # ContourData as the encoded value (DS strings from ds(), backslash-separated, space-padded to even length, as
-    # pydicom writes them): pydicom would otherwise build and re-validate one DSfloat per number (~6 us each; a
-    # clinical structure set has ~600 000 of them). Read or written, the element is the same.
-    text = "\\".join(ds_list(np.asarray(points_mm, dtype=float).reshape(-1), COORD_SIG))
+    # pydicom writes them) in the files' encoding (explicit VR little endian, study.write): pydicom writes such an
+    # element as it is, where it would otherwise build and re-validate one DSfloat per number (~6 us each; a
+    # clinical structure set has ~600 000). A value too long for explicit VR's 16-bit length goes the usual way.
+    values = ds_list(np.asarray(points_mm, dtype=float).reshape(-1), COORD_SIG)
+    text = "\\".join(values)
     raw = (text + " " * (len(text) % 2)).encode("ascii")
-    c[_CONTOUR_DATA] = RawDataElement(_CONTOUR_DATA, "DS", len(raw), raw, 0, True, True)
+    if len(raw) <= 0xFFFE:
+        c[_CONTOUR_DATA] = RawDataElement(_CONTOUR_DATA, "DS", len(raw), raw, 0, False, True)
+        c.set_original_encoding(False, True, c._character_set)  # written as it is, not re-encoded
+    else:
+        c.ContourData = values
     return c
 
 
