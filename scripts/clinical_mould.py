@@ -155,7 +155,7 @@ def main(argv=None) -> int:
         rec["dciodvfy_errors"] = {}
         for f in files:  # dciodvfy reports on stderr (and some versions on stdout): count both, one run
             out = _run(["dciodvfy", f])[0]
-            rec["dciodvfy_errors"][f.name] = sum("Error" in ln for ln in (out.stderr + out.stdout).splitlines())
+            rec["dciodvfy_errors"][f.name] = sum("Error" in ln for ln in out.stderr.splitlines() + out.stdout.splitlines())
     if shutil.which("drtdump"):
         rec["drtdump_exit"] = {f.name: _run(["drtdump", f])[0].returncode for f in files}
     r, _ = _run([sys.executable, ROOT / "scripts" / "tg43_independent.py", files[0], files[1], "--rtdose", files[2]])
