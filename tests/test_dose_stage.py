@@ -96,7 +96,7 @@ def test_dose_volume_optimizer_keeps_the_hard_d2cc_limit(small):
 def test_dose_volume_milp_starts_from_the_lp_sequence(small):
     case, chans = small
     spec = case.spec.model_copy(update={"dose": case.spec.dose.model_copy(
-        update={"dose_volume_method": "milp", "time_limit_s": 10.0, "v150_max_percent": 60})})
+        update={"dose_volume_method": "milp", "time_limit_s": 3.0, "v150_max_percent": 60})})  # it stops there
     case2 = case.__class__(case.name, case.description, case.path, spec, case.implant, case.voids, case.entry,
                            case.targets, case.oars)
     d_milp, _ = plan_dose(case2, chans, optimizer="dose_volume")

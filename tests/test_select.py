@@ -83,7 +83,9 @@ def test_column_generation_stops_converged_when_nothing_pays(small_case):
 
 @pytest.mark.slow
 def test_optimized_small_case_is_verified_and_logged(small_case, tmp_path):
-    plan, written = solve(_with(small_case, strategy="milp"), method="optimized", out_dir=tmp_path / "opt")
+    # (the MILP stops at its time limit with a 14 % gap; its incumbent is the same at 2 s as at 10 s)
+    plan, written = solve(_with(small_case, strategy="milp", time_limit_s=3.0), method="optimized",
+                          out_dir=tmp_path / "opt")
     assert plan["verification"]["passed"], plan["verification"]["violations"]
     sel = plan["selection"]
     assert sel["iterations"]

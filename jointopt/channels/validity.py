@@ -200,8 +200,7 @@ class ChannelObstacles:
         radius = float(upper_bound_mm) + self.spacing_mm
         if not np.isfinite(radius):
             radius = float(np.linalg.norm(np.ptp(np.vstack([pts, P]), axis=0))) + 1.0
-        return _min_distance(P, lo, dims, starts, pts, cell, radius, (self.spacing_mm / 2) ** 2,
-                                     np.empty(len(P)))
+        return _min_distance(P, lo, dims, starts, pts, cell, radius, (self.spacing_mm / 2) ** 2, np.empty(len(P)))
 
     @property
     def empty(self) -> bool:
