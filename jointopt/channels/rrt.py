@@ -23,7 +23,7 @@ import numpy as np
 from ..constants import (RRT_CHECK_SPACING_MM, RRT_ENTRY_CONNECT_ATTEMPTS, RRT_ENTRY_SAMPLE_PROBABILITY,
                          RRT_MAX_ITERATIONS, RRT_STEP_MM, RRT_TIME_LIMIT_S, TOL)
 from ..geometry._arcs_kernel import nearest_reachable, steer_one
-from ..geometry import any_perpendicular, arc_states, frozen, normalize, perpendicular, reachability_distance, sample_arc
+from ..geometry import any_perpendicular, arc_states, frozen, normalize, perpendicular, sample_arc
 from ..records import ArcPiece, Channel, DwellSegment, EntryZone, PlanResult
 from ..status import Status
 from .validity import ValidityChecker
@@ -35,12 +35,9 @@ class ArcSpace:
 
     min_bend_radius_mm: float
 
-    def distance(self, p_mm, t, q_mm) -> np.ndarray:
-        return reachability_distance(p_mm, t, q_mm, self.min_bend_radius_mm)
-
     def nearest(self, P_mm, T, n: int, q_mm) -> tuple[int, float]:
-        """The first of the states ``P_mm[:n], T[:n]`` nearest to ``q_mm`` by :meth:`distance` and that
-        distance (``(0, inf)`` when none reaches it)."""
+        """The first of the states ``P_mm[:n], T[:n]`` nearest to ``q_mm`` by the reachability distance (seed eq.
+        6, :func:`geometry.reachability_distance`, compiled) and that distance (``(0, inf)`` when none reaches it)."""
         i, d = nearest_reachable(P_mm, T, n, np.asarray(q_mm, dtype=np.float64),
                                  1.0 / self.min_bend_radius_mm * (1 + 1e-12))
         return int(i), float(d)

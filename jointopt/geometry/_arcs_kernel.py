@@ -17,6 +17,28 @@ from numba import njit
 _KAPPA_SERIES = 1e-6  # below this curvature (1/mm) the series forms are used (arcs.py uses it too)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _steer(px, py, pz, tx, ty, tz, q):  # pragma: no cover - compiled
+    """:func:`arcs.steer` for one state, scalars: ``(kappa, theta, length, perp0, perp1, perp2, b)``, ``length``
+    before the ``theta < 0`` rule (the callers apply it)."""
+    d0 = q[0] - px
+    d1 = q[1] - py
+    d2 = q[2] - pz
+    a = (d0 * tx + d2 * tz) + d1 * ty  # einsum's order (numpy 2.x: lanes 0 and 2 first)
+    p0 = d0 - a * tx
+    p1 = d1 - a * ty
+    p2 = d2 - a * tz
+    b = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
+    dist2 = a * a + b * b
+    kappa = 2.0 * b / dist2 if dist2 > 0 else 0.0
+    theta = math.atan2(a * kappa, 1.0 - b * kappa)
+    if kappa > _KAPPA_SERIES:
+        length = theta / kappa
+    else:
+        length = a / max(1.0 - b * kappa, 1e-300)
+    return kappa, theta, length, p0, p1, p2, b
+
+
 @njit(cache=True, nogil=True)
 def nearest_reachable(P, T, n, q, kappa_max):  # pragma: no cover - compiled
     """``(i, d_i)``: the first node of ``P[:n], T[:n]`` with the least reachability distance to ``q``
@@ -24,24 +46,8 @@ def nearest_reachable(P, T, n, q, kappa_max):  # pragma: no cover - compiled
     best = np.inf
     best_i = 0
     for i in range(n):
-        d0 = q[0] - P[i, 0]
-        d1 = q[1] - P[i, 1]
-        d2 = q[2] - P[i, 2]
-        a = (d0 * T[i, 0] + d2 * T[i, 2]) + d1 * T[i, 1]  # einsum's order (numpy 2.x: lanes 0 and 2 first)
-        p0 = d0 - a * T[i, 0]
-        p1 = d1 - a * T[i, 1]
-        p2 = d2 - a * T[i, 2]
-        b = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-        dist2 = a * a + b * b
-        kappa = 2.0 * b / dist2 if dist2 > 0 else 0.0
-        theta = math.atan2(a * kappa, 1.0 - b * kappa)
-        if not (kappa <= kappa_max and theta >= 0):
-            continue
-        if kappa > _KAPPA_SERIES:
-            length = theta / kappa
-        else:
-            length = a / max(1.0 - b * kappa, 1e-300)
-        if length < best:
+        kappa, theta, length, _, _, _, _ = _steer(P[i, 0], P[i, 1], P[i, 2], T[i, 0], T[i, 1], T[i, 2], q)
+        if kappa <= kappa_max and theta >= 0 and length < best:
             best = length
             best_i = i
     return best_i, best
@@ -51,21 +57,7 @@ def nearest_reachable(P, T, n, q, kappa_max):  # pragma: no cover - compiled
 def steer_one(p, t, q):  # pragma: no cover - compiled
     """:func:`arcs.steer` for one state: ``(kappa, theta, length, n0, n1, n2, straight)``; ``straight`` (b == 0)
     leaves the normal to the caller (``any_perpendicular``)."""
-    d0 = q[0] - p[0]
-    d1 = q[1] - p[1]
-    d2 = q[2] - p[2]
-    a = (d0 * t[0] + d2 * t[2]) + d1 * t[1]
-    p0 = d0 - a * t[0]
-    p1 = d1 - a * t[1]
-    p2 = d2 - a * t[2]
-    b = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-    dist2 = a * a + b * b
-    kappa = 2.0 * b / dist2 if dist2 > 0 else 0.0
-    theta = math.atan2(a * kappa, 1.0 - b * kappa)
-    if kappa > _KAPPA_SERIES:
-        length = theta / kappa
-    else:
-        length = a / max(1.0 - b * kappa, 1e-300)
+    kappa, theta, length, p0, p1, p2, b = _steer(p[0], p[1], p[2], t[0], t[1], t[2], q)
     if not theta >= 0:
         length = np.inf
     bb = b if b > 0 else 1.0

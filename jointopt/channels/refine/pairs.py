@@ -157,25 +157,26 @@ def _pair_inputs(nlp, fixed, moving):
         q = np.where(q >= 0, offs[b] + q, nx + 3 * b + np.arange(3))  # (the end node: a constant)
         return q, offs[b] + h1, offs[b] + h2, w2
 
+    def own_points(V, D, a, k, h_rows):
+        """The pairs' own sample points (channel ``a``, column ``k``): P into V[:3], h1/h2 into ``h_rows``."""
+        for b in np.unique(a):
+            sel = a == b
+            q, h1, h2, w = point(b, k[sel])
+            V[:3, sel], V[h_rows[0], sel], V[h_rows[1], sel], D[1, sel] = q.T, h1, h2, w
+
     out = {}
     if fixed:
         a, k, f = (np.array(v) for v in zip(*fixed))
         V = np.zeros((_N_FIXED, len(a)), dtype=np.int64)
         D = np.zeros((11, len(a)))
-        for b in np.unique(a):
-            sel = a == b
-            q, h1, h2, w = point(b, k[sel])
-            V[:3, sel], V[3, sel], V[4, sel], D[1, sel] = q.T, h1, h2, w
+        own_points(V, D, a, k, (3, 4))
         D[0], D[2], D[3], D[4], D[5:8], D[8:11] = bf, 0.0, m, kq, nlp.F0[f].T, nlp.F1[f].T
         out["fixed"] = (V, D)
     if moving:
         a, k, bb, t = (np.array(v) for v in zip(*moving))
         V = np.zeros((_N_MOVING, len(a)), dtype=np.int64)
         D = np.zeros((5, len(a)))
-        for b in np.unique(a):
-            sel = a == b
-            q, h1, h2, w = point(b, k[sel])
-            V[:3, sel], V[9, sel], V[10, sel], D[1, sel] = q.T, h1, h2, w
+        own_points(V, D, a, k, (9, 10))
         for b in np.unique(bb):
             sel = bb == b
             blk = blocks[b]
