@@ -140,6 +140,13 @@ SLOW_MODULES_S = {"test_needles": 45, "test_refine": 52, "test_dicom_import": 51
                   "test_report_html": 10}
 
 
+def pytest_configure(config):
+    # pytest-xdist (>= 3.6) reorders the groups by their number of tests (most first) unless told not to, which
+    # undid the longest-first order below: the one-test clinical chain (50 s) started last, alone, at the end
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
+
+
 def pytest_collection_modifyitems(config, items):
     """With pytest-xdist (``-n 2 --dist loadgroup``, README's test command) every module runs on one worker, so
     its module fixtures are built once; the tests that share the session's gyn1 compare run together. The groups
