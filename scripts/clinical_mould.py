@@ -83,14 +83,17 @@ def rotated_copy(rs: Path, out: Path, deg: float, axis=(1.0, 0.3, 0.0)) -> np.nd
     4x4 transform."""
     import pydicom
 
-    from jointopt.dicom.common import ds_list
+    from jointopt.dicom.common import ds_list, set_encoded_ds
 
     T = trimesh.transformations.rotation_matrix(np.radians(deg), np.asarray(axis) / np.linalg.norm(axis))
     ds = pydicom.dcmread(rs)
+    tag = pydicom.tag.Tag("ContourData")
     for roi in ds.ROIContourSequence:
         for c in roi.get("ContourSequence", []):
-            pts = np.asarray([float(v) for v in c.ContourData]).reshape(-1, 3)
-            c.ContourData = ds_list((pts @ T[:3, :3].T + T[:3, 3]).ravel(), sig=8)
+            elem = c.get_item(tag)  # the encoded value where it is still raw: no DSfloat per number
+            text = elem.value.decode("ascii") if elem.is_raw else "\\".join(str(v) for v in elem.value)
+            pts = np.array(text.split("\\"), dtype=float).reshape(-1, 3)
+            set_encoded_ds(c, tag, ds_list((pts @ T[:3, :3].T + T[:3, 3]).ravel(), sig=8))
     ds.save_as(out)
     return T
 

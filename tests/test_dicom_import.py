@@ -10,6 +10,8 @@ import json
 import numpy as np
 import pytest
 import trimesh
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from jointopt.candidates import mark_faces
 from jointopt.case import load_case
@@ -83,6 +85,66 @@ def test_hollow_cylinder_even_odd_uneven_spacing_and_two_per_plane(method):
     assert res.thickness_min_mm == pytest.approx(1.0) and res.thickness_max_mm == pytest.approx(2.5)
     # the hole is a hole: the axis is outside the mesh, the wall inside
     assert list(res.mesh.contains([[0.0, 0.0, 0.0], [11.0, 0.0, 0.0]])) == [False, True]
+
+
+def _smooth_both_ways(contours, monkeypatch, **kw):
+    """The smooth mesh with the signed distance computed only where marching cubes reads it (the default) and
+    at every grid node (the reference)."""
+    import functools
+
+    import jointopt.dicom.contour_mesh as cm
+    from jointopt.dicom.surface import reconstruct
+
+    banded = contours_to_mesh(contours, method="smooth", **kw)
+    monkeypatch.setattr(cm, "reconstruct", functools.partial(reconstruct, exact_everywhere=True))
+    dense = contours_to_mesh(contours, method="smooth", **kw)
+    monkeypatch.undo()
+    return banded.mesh, dense.mesh
+
+
+def _same_mesh(a, b) -> bool:
+    return np.array_equal(a.vertices, b.vertices) and np.array_equal(a.faces, b.faces)
+
+
+def test_banded_signed_distance_gives_the_dense_mesh_bit_for_bit(gyn1, monkeypatch):
+    """Axis-aligned box edges on grid nodes (distance exactly 0), a gap, holes and several contours per plane,
+    oblique planes: the banded signed distance gives the mesh of the dense one."""
+    box = trimesh.creation.box((20.0, 12.0, 30.0))
+    offsets = np.concatenate([np.arange(-14.5, -2, 1.0), np.arange(4.5, 15, 1.0)])
+    outer = trimesh.creation.cylinder(radius=15.0, height=30.0, sections=96)
+    inner = trimesh.creation.cylinder(radius=7.0, height=40.0, sections=96)
+    tube = trimesh.boolean.difference([outer, inner], engine="manifold")
+    for contours, kw in [(_contours(box, offsets_mm=offsets), {"grid_mm": 1.0}),
+                         (_contours(box, offsets_mm=offsets), {}),
+                         (_contours(tube, spacing_mm=2.5), {}),
+                         (_contours(gyn1["bladder"].copy().apply_transform(_rotation(25.0)), spacing_mm=3.0,
+                                    normal=_rotation(25.0)[:3, 2]), {})]:
+        banded, dense = _smooth_both_ways(contours, monkeypatch, **kw)
+        assert _same_mesh(banded, dense)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**32 - 1), planes=st.integers(2, 6), grid=st.sampled_from([0.5, 0.8, 1.0, 1.3]))
+def test_banded_signed_distance_on_random_star_stacks(seed, planes, grid, monkeypatch):
+    """Star-shaped contours whose radii jump from plane to plane (nodes far from both contours change sides), a
+    second, sometimes overlapping, contour on some planes (even-odd holes), vertices on the grid."""
+    rng = np.random.default_rng(seed)
+    contours = []
+    for k in range(planes):
+        for _ in range(1 + int(rng.random() < 0.4)):
+            m = int(rng.integers(5, 16))
+            ang = np.sort(rng.uniform(0, 2 * np.pi, m))
+            r = rng.uniform(2.0, 12.0) * rng.uniform(0.5, 1.0, m)
+            c = rng.integers(-6, 7, 2).astype(float)
+            xy = c + np.column_stack([r * np.cos(ang), r * np.sin(ang)])
+            if rng.random() < 0.3:
+                xy = np.round(xy / grid) * grid
+            contours.append(np.column_stack([xy, np.full(m, 2.0 * k)]))
+    try:
+        banded, dense = _smooth_both_ways(contours, monkeypatch, grid_mm=grid, normal=(0.0, 0.0, 1.0))
+    except CaseError:  # e.g. a plane whose contours cancel (even-odd) everywhere, or not a closed mesh
+        return
+    assert _same_mesh(banded, dense)
 
 
 @pytest.mark.parametrize("method", ["smooth", "slabs"])

@@ -10,8 +10,12 @@ import math
 from contextlib import contextmanager
 from typing import Iterator
 
+import numpy as np
 import pydicom
 from pydicom import config
+from pydicom.dataelem import DataElement, RawDataElement
+from pydicom.dataset import Dataset
+from pydicom.tag import Tag
 from pydicom.uid import generate_uid
 from pydicom.valuerep import format_number_as_ds, validate_value
 
@@ -39,22 +43,43 @@ def strict_validation() -> Iterator[None]:
 
 
 def ds(x: float, sig: int = 7) -> str:
-    """A DS string of at most 16 characters: ``x`` rounded to ``sig`` significant digits, then formatted."""
+    """A DS string of at most 16 characters: ``x`` rounded to ``sig`` significant digits, then formatted
+    (pydicom's ``format_number_as_ds``, which is ``str(x)`` whenever that fits)."""
     x = float(x)
     if not math.isfinite(x):
         raise ValueError(f"DS value must be finite, got {x!r}")
     if x != 0.0:
-        x = round(x, sig - 1 - int(math.floor(math.log10(abs(x)))))
+        x = round(x, sig - 1 - math.floor(math.log10(abs(x))))
     if x == 0.0:
         return "0"
-    s = format_number_as_ds(x)
-    if len(s) > 16:  # pragma: no cover - guarded by the rounding above
-        s = format_number_as_ds(float(f"{x:.{sig - 2}g}"))
+    s = str(x)
+    if len(s) > 16:
+        s = format_number_as_ds(x)
+        if len(s) > 16:  # pragma: no cover - guarded by the rounding above
+            s = format_number_as_ds(float(f"{x:.{sig - 2}g}"))
     return s
 
 
 def ds_list(values, sig: int = 7) -> list[str]:
-    return [ds(v, sig) for v in values]
+    return [ds(v, sig) for v in np.asarray(values, dtype=float).reshape(-1).tolist()]
+
+
+def set_encoded_ds(item: Dataset, tag: int, values: list[str]) -> None:
+    """Set the DS attribute ``tag`` of ``item`` to DS strings (e.g. from :func:`ds_list`) as its encoded value
+    (backslash-separated, space-padded to even length, as pydicom writes them), in ``item``'s original encoding
+    (set to explicit VR little endian, the files jointopt writes, where it has none): pydicom writes such an
+    element as it is, where it would otherwise build and re-validate one DSfloat per number (~6 us each; a
+    clinical structure set's contours hold ~600 000). A value too long for explicit VR's 16-bit length is set
+    the usual way."""
+    text = "\\".join(values)
+    raw = (text + " " * (len(text) % 2)).encode("ascii")
+    if len(raw) > 0xFFFE:
+        item[tag] = DataElement(tag, "DS", values)
+        return
+    if None in item.original_encoding:
+        item.set_original_encoding(False, True, item._character_set)
+    implicit, little = item.original_encoding
+    item[tag] = RawDataElement(Tag(tag), "DS", len(raw), raw, 0, implicit, little)
 
 
 def valid_value(keyword: str, vr: str, value: str) -> bool:

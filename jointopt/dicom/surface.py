@@ -38,6 +38,9 @@ SURFACE_FACES_PER_CELL = 4.5
 SURFACE_TAUBIN = (0.5, 0.53, 10)
 #: volume-restoring passes (each moves every vertex along its normal by (V_target - V) / area)
 SURFACE_VOLUME_PASSES = 3
+#: the signed distance is computed only at the nodes marching cubes reads; the others hold this many cells with
+#: the raster's sign (any value of that sign gives the same mesh; more than the node nudge below)
+SURFACE_FAR_H = 4.0
 #: grid values closer to the level than this fraction of a cell are pushed away from it, so that no mesh
 #: vertex falls on a grid node (marching cubes' zero-area and needle triangles)
 SURFACE_NODE_NUDGE = 0.02
@@ -89,9 +92,9 @@ def _densify(polys: Sequence[np.ndarray], step_mm: float) -> np.ndarray:
     return np.concatenate(out)
 
 
-def _plane_sdf(polys: Sequence[np.ndarray], x0: np.ndarray, h: float, shape: tuple[int, int]) -> np.ndarray:
-    """2D signed distance (mm, negative inside the even-odd region) of one plane's polygons at the grid nodes
-    ``x0 + (i, j) h``."""
+def _plane_inside(polys: Sequence[np.ndarray], x0: np.ndarray, h: float, shape: tuple[int, int]) -> np.ndarray:
+    """Whether each grid node ``x0 + (i, j) h`` lies in the even-odd region of one plane's polygons (scanline
+    raster)."""
     from skimage.draw import polygon as raster_polygon
 
     inside = np.zeros(shape, dtype=bool)
@@ -99,12 +102,42 @@ def _plane_sdf(polys: Sequence[np.ndarray], x0: np.ndarray, h: float, shape: tup
         q = (p - x0) / h
         rr, cc = raster_polygon(q[:, 0], q[:, 1], shape=shape)
         inside[rr, cc] ^= True  # even-odd
-    tree = cKDTree(_densify(polys, h / 16.0))
-    gi, gj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
-    nodes = x0 + h * np.column_stack([gi.ravel(), gj.ravel()])
-    d, _ = tree.query(nodes, workers=-1)
-    d = d.reshape(shape)
-    return np.where(inside, -d, d)
+    return inside
+
+
+class _PlaneSdf:
+    """One plane's 2D signed distance (mm, negative inside the even-odd region) at the grid nodes: the distance to
+    the contour edges, densely sampled (``h / 16``), in a KD-tree, computed where asked (:meth:`need`) and at
+    every node within one cell of the contours (the corners of the cells a contour sample lies in: every node
+    nearer to the contours than a cell, a node exactly on them included). Beyond that band no node is nearer
+    than a cell, and the raster's sign is the signed distance's sign: the nodes never asked hold
+    ``+-SURFACE_FAR_H * h`` with it. :func:`reconstruct` asks for every node whose value marching cubes reads,
+    so its mesh is the mesh of the signed distance computed at every node (``exact_everywhere=True``), bit for
+    bit."""
+
+    def __init__(self, polys: Sequence[np.ndarray], x0: np.ndarray, h: float, shape: tuple[int, int]):
+        self.x0, self.h = x0, h
+        self.inside = _plane_inside(polys, x0, h, shape)
+        self.done = np.zeros(shape, dtype=bool)
+        self.value = np.where(self.inside, -SURFACE_FAR_H * h, SURFACE_FAR_H * h).astype(np.float32)
+        pts = _densify(polys, h / 16.0)
+        self._tree = cKDTree(pts)
+        cell = np.floor((pts - x0) / h).astype(np.int64)
+        cell = np.clip(cell, 0, np.asarray(shape) - 2)
+        band = np.zeros(shape, dtype=bool)
+        for di in (0, 1):
+            for dj in (0, 1):
+                band[cell[:, 0] + di, cell[:, 1] + dj] = True
+        self.need(band)
+
+    def need(self, mask: np.ndarray) -> None:
+        todo = mask & ~self.done
+        if not todo.any():
+            return
+        i, j = np.nonzero(todo)
+        d, _ = self._tree.query(self.x0 + self.h * np.column_stack([i, j]), workers=-1)
+        self.value[i, j] = np.where(self.inside[i, j], -d, d)  # float64 -> float32, as a whole-grid cast does
+        self.done |= todo
 
 
 def _z_nodes(offsets: np.ndarray, below: np.ndarray, above: np.ndarray, gap_after: np.ndarray, h: float):
@@ -149,14 +182,53 @@ def _z_nodes(offsets: np.ndarray, below: np.ndarray, above: np.ndarray, gap_afte
     return (np.asarray(z), np.asarray(k0), np.asarray(k1), np.asarray(w), np.asarray(cap)), caps
 
 
+def _volume(sdf: dict, shape, z, k0, k1, w, cap, h) -> np.ndarray:
+    """The 3D grid of signed values: the planes' signed distances interpolated along the normal, the caps, the
+    outside border, nudged off the level."""
+    vol = np.empty((shape[0], shape[1], len(z)), dtype=np.float32)
+    for n in range(len(z)):
+        a = sdf[int(k0[n])].value
+        val = a if w[n] == 0.0 else (1.0 - w[n]) * a + w[n] * sdf[int(k1[n])].value
+        vol[:, :, n] = np.maximum(val, cap[n]) if np.isfinite(cap[n]) else val
+    # the grid's outermost layers are outside
+    vol[[0, -1], :, :] = np.maximum(vol[[0, -1], :, :], h)
+    vol[:, [0, -1], :] = np.maximum(vol[:, [0, -1], :], h)
+    vol[:, :, [0, -1]] = np.maximum(vol[:, :, [0, -1]], h)
+    nudge = SURFACE_NODE_NUDGE * h
+    small = np.abs(vol) < nudge
+    vol[small] = np.where(vol[small] < 0, -nudge, nudge)
+    return vol
+
+
+def _crossed_cell_corners(positive: np.ndarray) -> np.ndarray:
+    """The nodes that are a corner of a grid cell whose eight corners are not all of one sign."""
+    lo = positive[:-1, :-1, :-1].copy()
+    hi = lo.copy()
+    for di in (0, 1):
+        for dj in (0, 1):
+            for dk in (0, 1):
+                c = positive[di:positive.shape[0] - 1 + di, dj:positive.shape[1] - 1 + dj,
+                             dk:positive.shape[2] - 1 + dk]
+                lo &= c
+                hi |= c
+    crossed = hi & ~lo
+    out = np.zeros(positive.shape, dtype=bool)
+    for di in (0, 1):
+        for dj in (0, 1):
+            for dk in (0, 1):
+                out[di:out.shape[0] - 1 + di, dj:out.shape[1] - 1 + dj, dk:out.shape[2] - 1 + dk] |= crossed
+    return out
+
+
 def reconstruct(planes: Sequence[Sequence[np.ndarray]], offsets_mm: np.ndarray, below_mm: np.ndarray,
                 above_mm: np.ndarray, gap_after: np.ndarray, *, target_volume_mm3: float,
                 grid_mm: float | None = None, taubin: tuple[float, float, int] | None = None,
-                volume_passes: int | None = None) -> Surface:
+                volume_passes: int | None = None, exact_everywhere: bool = False) -> Surface:
     """The smooth surface through the planes' even-odd regions ``planes[k]`` (polygons ``(m, 2)``, local x, y) at
     ``offsets_mm[k]`` (ascending); ``below_mm``/``above_mm``: how far plane k's slab reaches (the end caps);
     ``gap_after[k]``: a gap between planes k and k+1 (the runs either side are closed separately). The volume
-    is restored to ``target_volume_mm3`` (the contour stack's)."""
+    is restored to ``target_volume_mm3`` (the contour stack's). ``exact_everywhere``: the signed distance at
+    every grid node (the reference; the default computes it only where marching cubes reads it, the same mesh)."""
     from skimage.measure import marching_cubes
 
     offsets = np.asarray(offsets_mm, dtype=float)
@@ -168,19 +240,26 @@ def reconstruct(planes: Sequence[Sequence[np.ndarray]], offsets_mm: np.ndarray, 
     shape = tuple(int(s) for s in np.ceil((pts.max(axis=0) + pad - x0) / h).astype(int) + 1)
     (z, k0, k1, w, cap), caps = _z_nodes(offsets, np.asarray(below_mm), np.asarray(above_mm), np.asarray(gap_after), h)
     used = np.unique(np.concatenate([k0, k1]))
-    sdf2 = {int(k): _plane_sdf(planes[k], x0, h, shape).astype(np.float32) for k in used}
-    vol = np.empty((shape[0], shape[1], len(z)), dtype=np.float32)
-    for n in range(len(z)):
-        a = sdf2[int(k0[n])]
-        val = a if w[n] == 0.0 else (1.0 - w[n]) * a + w[n] * sdf2[int(k1[n])]
-        vol[:, :, n] = np.maximum(val, cap[n]) if np.isfinite(cap[n]) else val
-    # the grid's outermost layers are outside
-    vol[[0, -1], :, :] = np.maximum(vol[[0, -1], :, :], h)
-    vol[:, [0, -1], :] = np.maximum(vol[:, [0, -1], :], h)
-    vol[:, :, [0, -1]] = np.maximum(vol[:, :, [0, -1]], h)
-    nudge = SURFACE_NODE_NUDGE * h
-    small = np.abs(vol) < nudge
-    vol[small] = np.where(vol[small] < 0, -nudge, nudge)
+    sdf = {int(k): _PlaneSdf(planes[k], x0, h, shape[:2]) for k in used}
+    mixed = w > 0.0
+    if exact_everywhere:
+        for p in sdf.values():
+            p.need(np.ones(shape[:2], dtype=bool))
+    else:
+        # where neighbouring planes disagree on inside, the interpolated sign needs both distances
+        for a, b in {(int(a), int(b)) for a, b in zip(k0[mixed], k1[mixed])}:
+            differ = sdf[a].inside != sdf[b].inside
+            sdf[a].need(differ)
+            sdf[b].need(differ)
+    vol = _volume(sdf, shape, z, k0, k1, w, cap, h)
+    if not exact_everywhere:
+        # every sign is now exact; marching cubes reads the corners of the cells whose corners differ in sign
+        corners = _crossed_cell_corners(vol > 0)
+        for n in range(len(z)):
+            sdf[int(k0[n])].need(corners[:, :, n])
+            if mixed[n]:
+                sdf[int(k1[n])].need(corners[:, :, n])
+        vol = _volume(sdf, shape, z, k0, k1, w, cap, h)
     verts, faces, _, _ = marching_cubes(vol, level=0.0, gradient_direction="ascent", allow_degenerate=False)
     xy = x0 + h * verts[:, :2]
     zz = np.interp(verts[:, 2], np.arange(len(z)), z)

@@ -8,11 +8,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from pydicom.dataelem import RawDataElement
 from pydicom.dataset import Dataset
 from pydicom.tag import Tag
 
-from ...dicom.common import ds_list
+from ...dicom.common import ds_list, set_encoded_ds
 from ...dicom.slicing import slice_mesh
 from ...status import CaseError
 from ..plan_json import channel_numbers
@@ -85,18 +84,9 @@ def _contour(geometric_type: str, points_mm: np.ndarray) -> Dataset:
     c = Dataset()
     c.ContourGeometricType = geometric_type
     c.NumberOfContourPoints = len(points_mm)
-    # ContourData as the encoded value (DS strings from ds(), backslash-separated, space-padded to even length, as
-    # pydicom writes them) in the files' encoding (explicit VR little endian, study.write): pydicom writes such an
-    # element as it is, where it would otherwise build and re-validate one DSfloat per number (~6 us each; a
-    # clinical structure set has ~600 000). A value too long for explicit VR's 16-bit length goes the usual way.
-    values = ds_list(np.asarray(points_mm, dtype=float).reshape(-1), COORD_SIG)
-    text = "\\".join(values)
-    raw = (text + " " * (len(text) % 2)).encode("ascii")
-    if len(raw) <= 0xFFFE:
-        c[_CONTOUR_DATA] = RawDataElement(_CONTOUR_DATA, "DS", len(raw), raw, 0, False, True)
-        c.set_original_encoding(False, True, c._character_set)  # written as it is, not re-encoded
-    else:
-        c.ContourData = values
+    # ContourData as its encoded value (the files are explicit VR little endian, study.write): ~600 000 numbers
+    # in a clinical structure set
+    set_encoded_ds(c, _CONTOUR_DATA, ds_list(np.asarray(points_mm, dtype=float).reshape(-1), COORD_SIG))
     return c
 
 
