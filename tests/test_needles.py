@@ -15,7 +15,7 @@ import yaml
 
 from jointopt.case import load_case
 from jointopt.channels.guides import GuidePose
-from jointopt.channels.needles import needle_candidates, tissue_violations
+from jointopt.channels.needles import OarTrees, needle_candidates, tissue_violations
 from jointopt.evaluate import verify_channels
 from jointopt.pipeline import solve
 from jointopt.records import ChannelAxis
@@ -123,6 +123,26 @@ def test_candidates_keep_the_tissue_rules(tmp_path):
     a = cands[0]
     b = GuidePose("needle", a.exit_mm + 1.0 * np.cross(a.direction, [0, 0, 1.0]), a.direction, a.length_mm)
     assert any("in tissue" in v for v in tissue_violations(case, b, others=(a,)))
+
+
+def test_cached_oar_trees_give_the_one_off_libigl_numbers(tmp_path):
+    """OarTrees (built once per case) answers what igl.signed_distance (unsigned) and igl.fast_winding_number
+    answer when they build their trees per call: the same numbers, bit for bit, inside, outside and on the
+    surface."""
+    case = load_case(phantoms.write_blocked_case(tmp_path))
+    trees = OarTrees(case)
+    rng = np.random.default_rng(7)
+    for k, o in enumerate(case.oars):
+        V = np.asarray(o.mesh.vertices_mm, dtype=np.float64)
+        F = np.asarray(o.mesh.faces, dtype=np.int64)
+        m = o.mesh.to_trimesh()
+        inward = m.vertices[:50] - 0.3 * m.vertex_normals[:50]
+        P = np.vstack([V.mean(axis=0) + rng.normal(0.0, 1.5 * np.ptp(V, axis=0).max(), (300, 3)), V[:20], inward])
+        d, *_ = igl.signed_distance(P, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)
+        assert np.array_equal(trees.distance_mm(k, P), np.abs(d))
+        w = np.asarray(igl.fast_winding_number(V, F, P))
+        assert np.array_equal(trees.winding_number(k, P), w)
+        assert (w > 0.5).any() and (w < 0.5).any()
 
 
 @pytest.mark.slow

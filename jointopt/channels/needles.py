@@ -22,9 +22,33 @@ from ..geometry.meshes import grid_points_in_mesh
 from .guides import KIND_NEEDLE, GuidePose
 
 
-def _structure_arrays(structure) -> tuple[np.ndarray, np.ndarray]:
-    return (np.asarray(structure.mesh.vertices_mm, dtype=np.float64),
-            np.asarray(structure.mesh.faces, dtype=np.int64))
+class OarTrees:
+    """Each OAR's libigl queries, built once per case and asked for every candidate needle: an AABB tree (exact
+    distances to the surface: what ``igl.signed_distance`` with the unsigned sign type computes, without
+    rebuilding its tree per call) and the fast winding-number hierarchy (``igl.fast_winding_number``'s, order 2,
+    accuracy 2). The same numbers as the one-off calls, bit for bit (tests/test_needles.py)."""
+
+    def __init__(self, case):
+        self.names: list[str] = []
+        self._arrays, self._aabb, self._fwn = [], [], []
+        for o in case.oars:
+            V = np.asarray(o.mesh.vertices_mm, dtype=np.float64)
+            F = np.asarray(o.mesh.faces, dtype=np.int64)
+            aabb, fwn = igl.AABB(), igl.FastWindingNumberBVH()
+            aabb.init(V, F)
+            fwn.init(V, F, 2)
+            self.names.append(o.name)
+            self._arrays.append((V, F))
+            self._aabb.append(aabb)
+            self._fwn.append(fwn)
+
+    def winding_number(self, k: int, points: np.ndarray) -> np.ndarray:
+        return np.asarray(self._fwn[k].winding_number(np.asarray(points, dtype=np.float64), 2.0))
+
+    def distance_mm(self, k: int, points: np.ndarray) -> np.ndarray:
+        V, F = self._arrays[k]
+        sq, _, _ = self._aabb[k].squared_distance(V, F, np.asarray(points, dtype=np.float64))
+        return np.sqrt(np.asarray(sq))
 
 
 def tissue_points(pose: GuidePose, spacing_mm: float = NEEDLE_CHECK_SPACING_MM) -> np.ndarray:
@@ -33,24 +57,25 @@ def tissue_points(pose: GuidePose, spacing_mm: float = NEEDLE_CHECK_SPACING_MM) 
     return pose.exit_mm + np.linspace(0.0, pose.length_mm, n)[:, None] * pose.direction
 
 
-def tissue_violations(case, pose: GuidePose, *, spec=None, others: tuple[GuidePose, ...] = ()) -> list[str]:
-    """The tissue rules a needle (or, with its own limits, the tandem) breaks, one line each."""
+def tissue_violations(case, pose: GuidePose, *, spec=None, others: tuple[GuidePose, ...] = (),
+                      trees: OarTrees | None = None) -> list[str]:
+    """The tissue rules a needle (or, with its own limits, the tandem) breaks, one line each. ``trees``: the
+    case's :class:`OarTrees` where many poses are checked (built here otherwise)."""
     spec = spec if spec is not None else case.spec.interstitial
+    trees = trees if trees is not None else OarTrees(case)
     out: list[str] = []
     if pose.kind == KIND_NEEDLE and pose.length_mm > spec.max_depth_mm + 1e-9:
         out.append(f"length in tissue {pose.length_mm:.2f} mm exceeds interstitial.max_depth_mm {spec.max_depth_mm:g}")
     pts = tissue_points(pose)
     tip = pts[-1:]
-    for o in case.oars:
-        V, F = _structure_arrays(o)
-        if float(np.asarray(igl.fast_winding_number(V, F, tip))[0]) > 0.5:
-            out.append(f"the tip lies inside {o.name}")
+    for k, name in enumerate(trees.names):
+        if float(trees.winding_number(k, tip)[0]) > 0.5:
+            out.append(f"the tip lies inside {name}")
         if pose.kind == KIND_NEEDLE:
-            d, *_ = igl.signed_distance(pts, V, F, sign_type=igl.SIGNED_DISTANCE_TYPE_UNSIGNED)
+            d = float(np.min(trees.distance_mm(k, pts)))
             need = spec.oar_margin_mm + NEEDLE_CHECK_SPACING_MM / 2
-            if float(np.min(np.abs(d))) < need - 1e-9:
-                out.append(f"{float(np.min(np.abs(d))):.2f} mm from {o.name}, below interstitial.oar_margin_mm "
-                           f"{spec.oar_margin_mm:g}")
+            if d < need - 1e-9:
+                out.append(f"{d:.2f} mm from {name}, below interstitial.oar_margin_mm {spec.oar_margin_mm:g}")
     if pose.kind == KIND_NEEDLE:
         for other in others:
             dist = _tissue_distance(pose, other)
@@ -98,6 +123,9 @@ def needle_candidates(case, *, tandem: GuidePose | None = None) -> list[GuidePos
     cos_exit = np.cos(np.radians(spec.max_exit_angle_deg))
     entry_n = np.asarray(case.entry.normal)
     centres, normals = implant.triangles_center, implant.face_normals
+    trees = OarTrees(case)
+    implant_inside = igl.FastWindingNumberBVH()  # igl.fast_winding_number's hierarchy, built once
+    implant_inside.init(np.asarray(implant.vertices, np.float64), np.asarray(implant.faces, np.int64), 2)
     out: list[GuidePose] = []
     for t in case.targets:
         tm = t.mesh.to_trimesh()
@@ -125,8 +153,8 @@ def needle_candidates(case, *, tandem: GuidePose | None = None) -> list[GuidePos
                 if length is None:
                     continue
                 pose = GuidePose(KIND_NEEDLE, frozen(p), frozen(d), length)
-                if _reenters(implant, pose) or tissue_violations(
-                        case, pose, others=(tandem,) if tandem is not None else ()):
+                if _reenters(implant_inside, pose) or tissue_violations(
+                        case, pose, others=(tandem,) if tandem is not None else (), trees=trees):
                     continue
                 out.append(pose)
     return out
@@ -145,10 +173,12 @@ def _length_through(target: trimesh.Trimesh, p: np.ndarray, d: np.ndarray, max_d
     return float(min(max_depth_mm, t.max() + TIP_TO_FIRST_DWELL_MM))
 
 
-def _reenters(implant: trimesh.Trimesh, pose: GuidePose) -> bool:
+def _reenters(inside: "igl.FastWindingNumberBVH", pose: GuidePose) -> bool:
+    """Whether the tissue part passes back through the implant (``inside``: the implant's winding-number
+    hierarchy, built once per case)."""
     pts = tissue_points(pose)[1:]
     pts = pts[(pts - pose.exit_mm) @ pose.direction > 0.5]
     if len(pts) == 0:
         return False
-    w = igl.fast_winding_number(np.asarray(implant.vertices, np.float64), np.asarray(implant.faces, np.int64), pts)
+    w = inside.winding_number(np.ascontiguousarray(pts, dtype=np.float64), 2.0)
     return bool(np.any(np.asarray(w) > 0.5))

@@ -31,7 +31,7 @@ from ..candidates import generate_superset
 from ..channels import ChannelObstacles
 from ..channels.guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide, pose_of
 from ..channels.layout import plan_layout
-from ..channels.needles import needle_candidates, tissue_violations
+from ..channels.needles import OarTrees, needle_candidates, tissue_violations
 from ..channels.problem import make_planner, plan_segment
 from ..channels.rrt import RRTOptions
 from ..constants import (OBSTACLE_SPACING_MM, PRECHECK_TIME_LIMIT_S, RNG_ADDED, RNG_PRECHECK, RNG_SELECTION_POINTS,
@@ -142,6 +142,7 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
     n_needles = sum(c.kind == "needle" for c in channels)
     max_needles = case.spec.interstitial.max_needles if case.spec.interstitial is not None else 0
     status = Status.NO_CANDIDATES if not pool else Status.CONVERGED
+    oar_trees = OarTrees(case) if needles else None
     t1 = time.perf_counter()
     record["objective_start"] = lp.objective
     record["v100_start"] = [float(x) for x in lp.v100_fraction]
@@ -150,7 +151,8 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
         if len(channels) >= cap or not any(room.values()):
             status = Status.BUDGET
             break
-        fits = [i for i, c in enumerate(pool) if i not in used and room[c.kind] and c.fits(placed, placed_poses, case)]
+        fits = [i for i, c in enumerate(pool)
+                if i not in used and room[c.kind] and c.fits(placed, placed_poses, case, oar_trees)]
         entry = {"iteration": it, "objective": lp.objective, "v100": [float(x) for x in lp.v100_fraction],
                  "fitting_candidates": len(fits)}
         if not fits:
@@ -244,7 +246,7 @@ class Column:
     def label(self):
         return int(self.id) if self.kind == "segment" else f"n{self.id}"
 
-    def fits(self, placed: ChannelObstacles, poses, case) -> bool:
+    def fits(self, placed: ChannelObstacles, poses, case, trees: OarTrees | None = None) -> bool:
         sep = case.channel.separation_mm
         if self.kind == "segment":
             c = self.segment
@@ -252,7 +254,7 @@ class Column:
         lead = self.pose.exit_mm - np.linspace(0.0, self.lead_mm, 8)[:, None] * self.pose.direction
         if placed.min_distance(lead, upper_bound_mm=sep + 1).min() < sep:
             return False
-        return not tissue_violations(case, self.pose, others=tuple(poses))
+        return not tissue_violations(case, self.pose, others=tuple(poses), trees=trees)
 
     def plan(self, case, env, placed, opts, seed: int, channel_id: int):
         if self.kind == "segment":
