@@ -414,3 +414,18 @@ def test_gyn1_layout_refines_to_verified_shorter_channels(record_property):
     assert all(r.final_length_mm <= r.initial_length_mm + 1e-9 for r in results)
     assert stats["replaced"] <= len(results) // 3
     assert elapsed < 240, f"refining gyn1 took {elapsed:.0f} s"
+
+
+def test_casadi_blas_runs_on_one_thread():
+    """CasADi's bundled OpenBLAS (IPOPT's MUMPS) on one thread: results that do not depend on the core count,
+    no spinning threads (jointopt.channels.refine.grid._one_blas_thread)."""
+    import ctypes
+    from pathlib import Path
+
+    from jointopt.channels.refine.grid import CASADI_BLAS_THREADS, casadi_module
+
+    ca = casadi_module()
+    libs = sorted(Path(ca.__file__).parent.glob("libcasadi-tp-openblas*"))
+    if not libs:
+        pytest.skip("this CasADi build bundles no OpenBLAS")
+    assert ctypes.CDLL(str(libs[0])).openblas_get_num_threads() == CASADI_BLAS_THREADS == 1

@@ -15,6 +15,8 @@ points in one call, far cheaper than CasADi's B-spline derivatives), through a C
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .kernels import spline_eval
@@ -31,7 +33,32 @@ def casadi_module():
     except ImportError as exc:  # pragma: no cover - casadi is a core dependency
         raise ImportError(f"channel refinement needs CasADi, which could not be imported ({exc}): "
                           "pip install casadi") from exc
+    _one_blas_thread(casadi.__file__)
     return casadi
+
+
+#: the threads of the OpenBLAS that CasADi's wheel bundles for IPOPT's MUMPS (one: see _one_blas_thread)
+CASADI_BLAS_THREADS = 1
+
+
+@functools.cache
+def _one_blas_thread(casadi_file: str) -> None:
+    """Run the OpenBLAS bundled with CasADi (``libcasadi-tp-openblas``, MUMPS's dense fronts) on
+    CASADI_BLAS_THREADS thread(s). With its default (one thread per core) a program's result depended on the
+    machine's core count (the joint program of tests/test_select.py's small case: 290 IPOPT iterations on two
+    threads, 296 on one, lengths differing at 1e-10 mm), and its idle threads spin in ``sched_yield``: 9-11 s
+    of system CPU in that 17 s program, taken from whatever else runs (the second refinement worker, a parallel
+    test), for no shorter wall time. Only CasADi's copy is set (numpy's and scipy's OpenBLAS are their own
+    libraries); where the library or its symbol is missing, nothing is done."""
+    import ctypes
+    from pathlib import Path
+
+    for lib in sorted(Path(casadi_file).parent.glob("libcasadi-tp-openblas*")):
+        try:
+            ctypes.CDLL(str(lib)).openblas_set_num_threads(CASADI_BLAS_THREADS)
+        except (OSError, AttributeError):  # pragma: no cover - another build of CasADi
+            continue
+        return
 
 
 class ClearanceGrid:
