@@ -171,22 +171,26 @@ def test_round_derivatives_match_finite_differences(open_box, three_channels):
     x = np.concatenate(nlp.x0) + 1e-3 * r.standard_normal(sum(len(a) for a in nlp.x0))
     p = nlp.centres(nlp.x0)
     g_fn = ca.Function("g", [nlp_dict["x"], nlp_dict["p"]], [nlp_dict["g"]])
+
+    def dense(m):  # CasADi DM -> numpy through scipy.sparse (DM.full() walks every element in Python: ~8 s here)
+        return ca.DM(m).sparse().toarray()
+
     g, J = funcs["jac_g"](x, p)
-    J = np.asarray(ca.densify(J))
-    assert np.max(np.abs(np.asarray(g).ravel() - np.asarray(g_fn(x, p)).ravel())) < 1e-10
+    J = dense(J)
+    assert np.max(np.abs(dense(g).ravel() - dense(g_fn(x, p)).ravel())) < 1e-10
     lam = r.standard_normal(J.shape[0])
-    H = np.asarray(ca.densify(funcs["hess_lag"](x, p, 0.7, lam)))
+    H = dense(funcs["hess_lag"](x, p, 0.7, lam))
     assert np.array_equal(H, np.triu(H))
     H = H + np.triu(H, 1).T
     eps = 1e-6
     for i in r.choice(len(x), 20, replace=False):
         e = np.zeros(len(x))
         e[i] = eps
-        dg = (np.asarray(g_fn(x + e, p)) - np.asarray(g_fn(x - e, p))).ravel() / (2 * eps)
+        dg = (dense(g_fn(x + e, p)) - dense(g_fn(x - e, p))).ravel() / (2 * eps)
         assert np.max(np.abs(dg - J[:, i])) < 1e-6
         gp, gm = funcs["grad_f"](x + e, p)[1], funcs["grad_f"](x - e, p)[1]
-        Jp, Jm = (np.asarray(ca.densify(funcs["jac_g"](x + s * e, p)[1])) for s in (1, -1))
-        col = 0.7 * np.asarray(gp - gm).ravel() / (2 * eps) + lam @ (Jp - Jm) / (2 * eps)
+        Jp, Jm = (dense(funcs["jac_g"](x + s * e, p)[1]) for s in (1, -1))
+        col = 0.7 * (dense(gp) - dense(gm)).ravel() / (2 * eps) + lam @ (Jp - Jm) / (2 * eps)
         assert np.max(np.abs(col - H[:, i])) < 1e-5 * max(1.0, np.abs(H).max())
 
 
