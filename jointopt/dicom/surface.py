@@ -3,7 +3,9 @@
 The slab stack (:mod:`.contour_mesh`, ``method="slabs"``) is a staircase: its face normals point along or across
 the slice normal, never at what lies beside the structure. Here, per plane, the even-odd region of its contours
 gets its 2D signed distance (exact distance to the contour edges, densely sampled, in a KD-tree; the sign from a
-scanline raster, negative inside) at the nodes of a regular in-plane grid; between neighbouring planes the signed
+scanline raster, negative inside) at the nodes of a regular in-plane grid (computed at the nodes marching cubes
+reads, a band around the surface; elsewhere only the sign matters, and the mesh is the one of the distance at
+every node, bit for bit: ``exact_everywhere``); between neighbouring planes the signed
 distance is interpolated linearly along the normal (so a boundary that moves steadily from plane to plane, an
 oblique flat face say, becomes a flat face again); the end planes of each run of planes (the ends of the stack and
 the planes beside a gap) reach half a spacing on their open side, as their slabs do, with a flat cap there; the
