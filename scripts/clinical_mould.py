@@ -91,8 +91,8 @@ def rotated_copy(rs: Path, out: Path, deg: float, axis=(1.0, 0.3, 0.0)) -> np.nd
     for roi in ds.ROIContourSequence:
         for c in roi.get("ContourSequence", []):
             elem = c.get_item(tag)  # the encoded value where it is still raw: no DSfloat per number
-            text = elem.value.decode("ascii") if elem.is_raw else "\\".join(str(v) for v in elem.value)
-            pts = np.array(text.split("\\"), dtype=float).reshape(-1, 3)
+            vals = elem.value.decode("ascii").split("\\") if elem.is_raw else elem.value
+            pts = np.array(vals, dtype=float).reshape(-1, 3)
             set_encoded_ds(c, tag, ds_list((pts @ T[:3, :3].T + T[:3, 3]).ravel(), sig=8))
     ds.save_as(out)
     return T

@@ -111,19 +111,20 @@ def _farthest_points(points: np.ndarray, k: int) -> np.ndarray:
     return np.array(chosen)
 
 
-def needle_candidates(case, *, tandem: GuidePose | None = None) -> list[GuidePose]:
+def needle_candidates(case, *, tandem: GuidePose | None = None, trees: OarTrees | None = None) -> list[GuidePose]:
     """Candidate needles for every target: exit points on the implant surface facing the target (spread by
     farthest-point sampling, the entry base excluded), directions through the target within the exit cone
     (towards its centroid and towards points spread over it), each as long as needed to cross the target plus
     the tip-to-first-dwell distance, at most ``max_depth_mm``; only those that keep every tissue rule (the
-    separation from the tandem included). Deterministic."""
+    separation from the tandem included). Deterministic. ``trees``: the case's :class:`OarTrees` (built here
+    otherwise)."""
 
     spec = case.spec.interstitial
     implant = case.implant.to_trimesh()
     cos_exit = np.cos(np.radians(spec.max_exit_angle_deg))
     entry_n = np.asarray(case.entry.normal)
     centres, normals = implant.triangles_center, implant.face_normals
-    trees = OarTrees(case)
+    trees = trees if trees is not None else OarTrees(case)
     implant_inside = igl.FastWindingNumberBVH()  # igl.fast_winding_number's hierarchy, built once
     implant_inside.init(np.asarray(implant.vertices, np.float64), np.asarray(implant.faces, np.int64), 2)
     out: list[GuidePose] = []

@@ -108,7 +108,8 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
                     "log": log, "timings_s": timings, "v150_max_percent": dspec.v150_max_percent,
                     "dose_points_per_structure": sel.max_points}
     t1 = time.perf_counter()
-    needles = needle_columns(case, env, fixed)
+    oar_trees = OarTrees(case)  # the needles' tissue checks, candidates and fits (16 ms on gyn1)
+    needles = needle_columns(case, env, fixed, oar_trees)
     pool = [Column("segment", int(c.id), c.dwell_positions_mm,
                    np.repeat(c.direction[None], len(c.dwell_positions_mm), 0), segment=c) for c in cands] + needles
     record["needle_candidates"] = len(needles)
@@ -142,7 +143,6 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
     n_needles = sum(c.kind == "needle" for c in channels)
     max_needles = case.spec.interstitial.max_needles if case.spec.interstitial is not None else 0
     status = Status.NO_CANDIDATES if not pool else Status.CONVERGED
-    oar_trees = OarTrees(case) if needles else None
     t1 = time.perf_counter()
     record["objective_start"] = lp.objective
     record["v100_start"] = [float(x) for x in lp.v100_fraction]
@@ -263,7 +263,7 @@ class Column:
         return res
 
 
-def needle_columns(case, env, fixed) -> list[Column]:
+def needle_columns(case, env, fixed, trees: OarTrees | None = None) -> list[Column]:
     """The case's needle candidates (``interstitial`` block) as columns: each with its lead (the shortest with
     full wall clearance; a candidate without one is dropped) and its dwell positions from the tip back to the
     start of the lead."""
@@ -273,7 +273,7 @@ def needle_columns(case, env, fixed) -> list[Column]:
     tandem = next((pose_of(c) for c in fixed if c.kind == "tandem"), None)
     wall_req = env.checker(ChannelObstacles(), case.planner.check_spacing_mm).wall_requirement_mm
     out = []
-    for k, pose in enumerate(needle_candidates(case, tandem=tandem)):
+    for k, pose in enumerate(needle_candidates(case, tandem=tandem, trees=trees)):
         lead = lead_length_mm(env, pose, wall_req)
         if lead is None:
             continue
