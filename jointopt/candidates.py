@@ -290,6 +290,21 @@ def _dist_to_segment(points, a, b):
     return np.linalg.norm(points - (a + s[:, None] * ab), axis=1)
 
 
+def _near_duplicate(ends: np.ndarray, a: np.ndarray, b: np.ndarray, w: float) -> bool:
+    """Whether a kept segment (``ends`` (k, 2, 3): start, tip) has both ends within ``w`` of (a, b), either way
+    round. Vectorized with a slack, then decided by the scalar ``np.linalg.norm`` tests on the few near ones (the
+    same floating-point comparisons as one segment at a time)."""
+    d2 = lambda p, q: ((p - q) ** 2).sum(axis=-1)  # noqa: E731
+    lim = (w * (1 + 1e-9)) ** 2
+    S, T = ends[:, 0], ends[:, 1]
+    near = ((d2(S, a) < lim) & (d2(T, b) < lim)) | ((d2(S, b) < lim) & (d2(T, a) < lim))
+    for s, t in ends[np.nonzero(near)[0]]:
+        if ((np.linalg.norm(s - a) < w and np.linalg.norm(t - b) < w)
+                or (np.linalg.norm(s - b) < w and np.linalg.norm(t - a) < w)):
+            return True
+    return False
+
+
 def _layer_proposals(reps, checker, tol, w, min_len, max_len, sep, *, n_seeds: int):
     """(covered count, start, tip) of the runs through one layer's representative points."""
     fan = _direction_fan()
@@ -368,25 +383,23 @@ def generate_superset(case, env, base: CandidateSet, *, max_candidates: int, lay
     for i in range(max((len(r) for r in ranked), default=0)):
         proposals += [r[i] for r in ranked if i < len(r)]
     kept: list[DwellSegment] = []
+    ends = np.empty((max(1, max_candidates), 2, 3))  # the kept segments' (start, tip)
     for count, a, b in proposals:
+        # a near-duplicate of a kept segment (both ends within w, either way round: the test does not depend on
+        # the orientation, so it goes first, before the costlier exit test)
+        if kept and _near_duplicate(ends[:len(kept)], a, b, w):
+            continue
         if np.linalg.norm(b - entry_c) < np.linalg.norm(a - entry_c):
             a, b = b, a
         if not has_exit(a, normalize(a - b), checker, ch.min_bend_radius_mm):
             if not has_exit(b, normalize(b - a), checker, ch.min_bend_radius_mm):
                 continue
             a, b = b, a
-        dup = False
-        for k in kept:
-            if ((np.linalg.norm(k.start_mm - a) < w and np.linalg.norm(k.tip_mm - b) < w)
-                    or (np.linalg.norm(k.start_mm - b) < w and np.linalg.norm(k.tip_mm - a) < w)):
-                dup = True
-                break
-        if dup:
-            continue
         pos = dwell_positions_on_segment(a, b, step)
         if len(pos) < opts.min_dwells_per_segment:
             continue
         covered = np.nonzero(_dist_to_segment(reps, a, b) <= tol)[0]
+        ends[len(kept)] = a, b
         kept.append(DwellSegment(len(kept), frozen(a), frozen(b), frozen(normalize(b - a)), pos,
                                  frozen(covered, dtype=int)))
         if len(kept) >= max_candidates:

@@ -151,6 +151,30 @@ def test_candidate_runs_are_the_numpy_runs(seed, n, tol):
         assert np.isclose(got[1], want[1], rtol=0, atol=1e-12) and np.isclose(got[2], want[2], rtol=0, atol=1e-12)
 
 
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), k=st.integers(1, 60))
+def test_superset_duplicate_test_is_the_one_at_a_time_loop(seed, k):
+    """The superset's vectorized near-duplicate test (jointopt.candidates._near_duplicate) decides as the loop over
+    the kept segments it replaced, ends exactly w away (ties) and a few ulps either side included."""
+    from jointopt.candidates import _near_duplicate
+
+    rng = np.random.default_rng(seed)
+    w = 2.5
+    ends = rng.uniform(-6, 6, (k, 2, 3))
+    a, b = rng.uniform(-6, 6, 3), rng.uniform(-6, 6, 3)
+    j = int(rng.integers(k))  # one kept segment with its ends at (about) w from a and b, either way round
+    for i, p in enumerate((a, b) if rng.random() < 0.5 else (b, a)):
+        u = rng.normal(size=3)
+        ends[j, i] = p + np.nextafter(w, rng.choice([0.0, np.inf])) * u / np.linalg.norm(u) if rng.random() < 0.5 \
+            else p + w * np.eye(3)[int(rng.integers(3))]
+
+    def loop():
+        return any((np.linalg.norm(s - a) < w and np.linalg.norm(t - b) < w)
+                   or (np.linalg.norm(s - b) < w and np.linalg.norm(t - a) < w) for s, t in ends)
+
+    assert _near_duplicate(ends, a, b, w) == loop()
+
+
 def _grid(walls, spacing_mm):
     lo = walls.implant_vertices.min(axis=0) - 2 * spacing_mm
     hi = walls.implant_vertices.max(axis=0) + 2 * spacing_mm
