@@ -24,6 +24,10 @@ class Tolerances:
     dwell_on_axis_mm: float = 1e-3
     #: volume (mm^3) of intersection above which a target counts as overlapping the implant
     overlap_volume_mm3: float = 1e-2
+    #: the joint refinement counts a channel as longer than its seed only beyond this (mm): the program bounds
+    #: each channel's arc length by its seed's, so a larger difference is the solver's tolerance on that bound
+    #: plus the axis polylines' chord sampling (3.5e-6 mm measured on the parametrial phantom)
+    refine_length_mm: float = 1e-4
 
 
 TOL = Tolerances()

@@ -69,6 +69,18 @@ def test_needles_reach_the_distant_tumour(parametrial):
 
 
 @pytest.mark.slow
+def test_the_joint_refinement_is_used_when_it_verifies(parametrial):
+    """Both parametrial plans' joint refinement verifies and is shorter than the sequential result; its channels at
+    their length bound read a few nanometres longer than their seeds, and keeping those seeds (the rule before
+    TOL.refine_length_mm) broke the separation of the set, so the joint result was thrown away."""
+    _, implant_only, icis, _ = parametrial
+    for plan in (implant_only, icis):
+        r = plan["refinement"]
+        assert r["mode"] == "joint", r["joint_reason"]
+        assert r["final_length_mm"] < r["sequential_length_mm"] - 0.01, r
+
+
+@pytest.mark.slow
 def test_every_needle_keeps_its_rules(parametrial):
     case, _, icis, _ = parametrial
     spec = case.spec.interstitial

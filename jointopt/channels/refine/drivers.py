@@ -16,6 +16,7 @@ from concurrent.futures.process import BrokenProcessPool
 
 import numpy as np
 
+from ...constants import TOL
 from ...status import Status, worst
 from .grid import ClearanceGrid
 from .nlp import ChannelNLP
@@ -131,8 +132,12 @@ def _joint(case, env, seeds, seed_rrt, rrt, segs, options, grid, t0, fixed_axes=
         return None, Status.SOLVER_ERROR, f"solver_error: {reason}; continuity defect {defect:.2e} mm", iters
     new = [c for c, _ in built]
     viol = _verify(case, new, fixed_axes, env.walls)
-    # channels that fail on their own, or (with keep_length) came out longer than their seed, keep the seed
-    longer = {b for b, c in enumerate(new) if options.keep_length and c.length_mm > seeds[b].length_mm}
+    # channels that fail on their own, or (with keep_length) came out longer than their seed, keep the seed;
+    # "longer" beyond TOL.refine_length_mm: the program bounds every channel's length by its seed's, and a channel
+    # at that bound reads a few nanometres longer (IPOPT's tolerance, the axis's chord sampling) -- keeping its
+    # seed then paired it with neighbours that had moved against its joint version, and the set failed
+    longer = {b for b, c in enumerate(new)
+              if options.keep_length and c.length_mm > seeds[b].length_mm + TOL.refine_length_mm}
     kept = set()
     if viol or longer:
         kept = longer | {b for b, c in enumerate(new) if _verify(case, [c], fixed_axes, env.walls)}

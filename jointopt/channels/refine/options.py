@@ -97,7 +97,8 @@ class RefineOptions:
     #: the entry cone used is max_entry_angle_deg - entry_angle_margin_deg
     entry_angle_margin_deg: float = 0.01
     #: a channel's length may not exceed its seed's (the RRT path, or the sequential result in the joint
-    #: program); a refined channel that is not shorter is not used
+    #: program); a refined channel that is not shorter is not used (in the joint program: one longer than its
+    #: seed by more than ``TOL.refine_length_mm``, the solver's tolerance on the bound)
     keep_length: bool = True
     #: fixed axes enter the separation constraints as chords through their vertices, at most this long and
     #: deviating at most this much from the axis (the deviation is added to the requirement)
