@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 if os.environ.get("PYTEST_XDIST_WORKER"):  # one core per worker: no oversubscription by BLAS or the dose kernel
@@ -91,6 +92,36 @@ def split_edges(mesh: trimesh.Trimesh, frac: float = 1e-5, *, dent_mm: float = 0
         F[fi], F[gi] = [a, p, c], [b, p, d]
         F += [[p, b, c], [p, a, d]]
     return trimesh.Trimesh(np.array(V), np.array(F), process=False)
+
+
+def run_cli(*args, cwd=None) -> subprocess.CompletedProcess:
+    """``jointopt ARGS`` through the console script's own entry point (:func:`jointopt.cli.main`: its exit codes
+    and its bad-input safety net) in this process, stdout and stderr captured: the command's code without a new
+    interpreter's ~1.6 s of imports. An exception that escapes ``main`` fails the calling test with its
+    traceback (a user would have seen one). Each module that checks the command keeps at least one real
+    subprocess (``[sys.executable, "-m", "jointopt.cli", ...]``), as a user runs it."""
+    import contextlib
+    import io
+    import sys
+
+    from jointopt import cli
+
+    out, err = io.StringIO(), io.StringIO()
+    argv, here = sys.argv, os.getcwd()
+    code = 0
+    try:
+        sys.argv = ["jointopt", *map(str, args)]
+        if cwd is not None:
+            os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                cli.main()
+            except SystemExit as exc:
+                code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        sys.argv = argv
+        os.chdir(here)
+    return subprocess.CompletedProcess(["jointopt", *map(str, args)], code, out.getvalue(), err.getvalue())
 
 
 @pytest.fixture

@@ -3,8 +3,6 @@ deep or large overlaps are refused, slivers are repaired, and bad files give one
 from __future__ import annotations
 
 import struct
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -16,7 +14,7 @@ from jointopt.constants import MESH_SLIVER_ANGLE_DEG
 from jointopt.geometry.meshes import min_triangle_angle_deg, to_manifold
 from jointopt.status import CaseError
 
-from conftest import split_edges, box_mesh, write_case
+from conftest import run_cli, split_edges, box_mesh, write_case
 
 
 def _cylinder_implant():
@@ -158,8 +156,7 @@ def test_sliver_implant_is_cleaned(tmp_path):
 
 
 def _cli(path, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "solve", str(path), "--out", str(tmp_path / "out")],
-                       capture_output=True, text=True)
+    r = run_cli("solve", path, "--out", tmp_path / "out")
     assert r.returncode == 2, r.stderr
     assert "Traceback" not in r.stderr + r.stdout
     lines = r.stderr.strip().splitlines()

@@ -14,11 +14,17 @@ import pytest
 
 from jointopt.testing.phantoms import write_bent_canal_case
 
+from conftest import run_cli
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "scripts" / "tg43_independent.py"
 
 
-def _cli(*args, cwd=None):
+def _cli(*args, cwd=None, process: bool = False):
+    """``jointopt ARGS``: through the entry point in this process (conftest.run_cli), or with ``process`` as a user
+    runs it (the module's ``solve --dicom``)."""
+    if not process:
+        return run_cli(*args, cwd=cwd)
     return subprocess.run([sys.executable, "-m", "jointopt.cli", *map(str, args)], capture_output=True, text=True,
                           cwd=cwd, timeout=300)
 
@@ -28,7 +34,7 @@ def solved_dir(tmp_path_factory):
     root = tmp_path_factory.mktemp("dicom_cli")
     case = write_bent_canal_case(root)
     out = root / "plan"
-    r = _cli("solve", case, "--method", "rrt", "--out", out, "--dicom")
+    r = _cli("solve", case, "--method", "rrt", "--out", out, "--dicom", process=True)
     assert r.returncode == 0, r.stdout + r.stderr
     return root, case, out
 

@@ -19,6 +19,8 @@ from jointopt.pipeline import solve
 from jointopt.status import CaseError
 from jointopt.testing import phantoms
 
+from conftest import run_cli
+
 
 def _with_tandem(tmp: Path, tandem: dict | None = None, make=phantoms.write_narrow_case) -> Path:
     path = make(tmp)
@@ -58,8 +60,7 @@ def test_bad_tandem_is_one_line_exit_2(tmp_path, tandem, msg):
     path = _with_tandem(tmp_path, tandem)
     with pytest.raises(CaseError, match=msg.replace(".", r"\.")):
         load_case(path)
-    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "solve", str(path), "--method", "rrt",
-                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    r = run_cli("solve", path, "--method", "rrt", "--out", tmp_path / "o")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert not (tmp_path / "o").exists()
 
@@ -114,8 +115,7 @@ def test_cli_verify_accepts_the_tandem_plan_and_catches_a_bent_tandem(narrow_tan
 
     shutil.copytree(out, tmp_path / "bad")
     (tmp_path / "bad" / "plan.json").write_text(json.dumps(bad))
-    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "verify", str(tmp_path / "bad")], capture_output=True,
-                       text=True)
+    r = run_cli("verify", tmp_path / "bad")
     assert r.returncode == 1 and "not straight" in r.stdout, r.stdout + r.stderr
 
 

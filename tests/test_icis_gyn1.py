@@ -3,15 +3,13 @@ ring applicator with the same tandem on the top tumour, keeps the side tumour co
 D2cc limit, under the same dose-volume protocol; every channel, needle and the tandem pass verification."""
 from __future__ import annotations
 
-import subprocess
-import sys
 
 import pytest
 
 from jointopt.case import load_case
 from jointopt.pipeline import solve
 
-from conftest import ROOT
+from conftest import ROOT, run_cli
 
 ICIS = ROOT / "cases" / "gyn1_icis.yaml"
 
@@ -37,7 +35,7 @@ def test_icis_beats_ring_and_tandem_on_gyn1(plans):
     assert icis["status"] == "ok" and icis["verification"]["passed"], icis["verification"]["violations"]
     kinds = [c["kind"] for c in icis["channels"]]
     assert kinds.count("tandem") == 1
-    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "verify", str(written)], capture_output=True, text=True)
+    r = run_cli("verify", written)
     assert r.returncode == 0, r.stdout + r.stderr
 
 

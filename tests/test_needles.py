@@ -4,8 +4,6 @@ the blocked phantom: the needles' OAR margin binds; every needle rule is checked
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from dataclasses import replace
 
 import igl
@@ -20,6 +18,8 @@ from jointopt.evaluate import verify_channels
 from jointopt.pipeline import solve
 from jointopt.records import ChannelAxis
 from jointopt.testing import phantoms
+
+from conftest import run_cli
 
 ICIS = {"max_needles": 6, "max_depth_mm": 40, "oar_margin_mm": 5, "separation_mm": 5, "max_exit_angle_deg": 45}
 
@@ -63,7 +63,7 @@ def test_needles_reach_the_distant_tumour(parametrial):
         assert m["within_limit"], (o, m)
     assert icis["status"] == "ok" and icis["verification"]["passed"], icis["verification"]["violations"]
     assert icis["printable"]["passed"] and all(icis["printable"]["lumens_open"])
-    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "verify", str(out)], capture_output=True, text=True)
+    r = run_cli("verify", out)
     assert r.returncode == 0, r.stdout + r.stderr
     assert icis["selection"]["needle_candidates"] > 0
 

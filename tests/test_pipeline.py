@@ -15,7 +15,7 @@ from jointopt.case import load_case
 from jointopt.geometry import rotation_between
 from jointopt.pipeline import solve
 
-from conftest import GYN1, ROOT
+from conftest import GYN1, ROOT, run_cli
 
 GOLDEN = json.loads((ROOT / "tests" / "golden" / "gyn1_rrt.json").read_text())
 
@@ -71,7 +71,7 @@ def test_cli_verify_names_a_violation(gyn1_plan, tmp_path):
     plan["channels"][0]["axis_mm"] = axis.tolist()
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(plan))
-    r = subprocess.run([sys.executable, "-m", "jointopt.cli", "verify", str(bad)], capture_output=True, text=True)
+    r = run_cli("verify", bad)
     assert r.returncode == 1
     assert "channel 0" in r.stdout and "VIOLATION" in r.stdout
 

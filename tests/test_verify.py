@@ -17,6 +17,8 @@ from jointopt.case import load_case
 from jointopt.testing.phantoms import write_narrow_case
 from jointopt.pipeline import solve
 
+from conftest import run_cli
+
 
 @pytest.fixture(scope="module")
 def solved(tmp_path_factory):
@@ -40,7 +42,11 @@ def _copy(solved, tmp_path: Path, edit=None) -> Path:
     return d / "plan.json"
 
 
-def _verify(*args) -> subprocess.CompletedProcess:
+def _verify(*args, process: bool = False) -> subprocess.CompletedProcess:
+    """``jointopt verify ARGS``: through the entry point in this process (conftest.run_cli), or with ``process`` as
+    a user runs it (the intact plan and one bad input)."""
+    if not process:
+        return run_cli("verify", *args)
     return subprocess.run([sys.executable, "-m", "jointopt.cli", "verify", *map(str, args)],
                           capture_output=True, text=True, timeout=300)
 
@@ -60,7 +66,7 @@ def _bad_input(r: subprocess.CompletedProcess) -> str:
 
 # --------------------------------------------------------------------------------------------- exit 0
 def test_intact_plan_passes_every_check(solved):
-    r = _verify(solved[1] / "plan.json")
+    r = _verify(solved[1] / "plan.json", process=True)
     assert r.returncode == 0, r.stdout + r.stderr
     assert r.stdout.splitlines()[0].startswith("ok: 2 channel(s) pass every rule (min clearance ")
     checked = [line.strip() for line in r.stdout.splitlines() if line.strip().startswith("checked: ")]
@@ -119,7 +125,7 @@ def test_channel_diameter_different_from_the_case_is_a_violation(solved, tmp_pat
 
 # --------------------------------------------------------------------------------------------- exit 2
 def test_missing_axis_is_bad_input_on_one_line(solved, tmp_path):
-    r = _verify(_copy(solved, tmp_path, lambda plan: plan["channels"][1].pop("axis_mm")))
+    r = _verify(_copy(solved, tmp_path, lambda plan: plan["channels"][1].pop("axis_mm")), process=True)
     assert _bad_input(r) == "error: plan.json: channels.1.axis_mm: missing required key"
 
 
