@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import tempfile
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable
@@ -15,7 +15,7 @@ import numpy as np
 
 from .constants import RNG_CANDIDATES, RNG_ENVIRONMENT
 
-from .candidates import generate_candidates
+from .candidates import CandidateSet, generate_candidates
 from .dose.stage import plan_dose
 from .case import Case
 from .evaluate import COVERAGE_NS, coverage_radii, verify_channels
@@ -28,6 +28,7 @@ from .report.outdir import OutputTarget, check_target, staged_output
 from .report.printable import (CHANNELS_STL, IMPLANT_3MF, IMPLANT_STL, build_printable, check_written, print_orientation,
                                printed_axis, write_printable)
 from .channels import build_environment
+from .channels.environment import Environment
 from .parallel import Background
 from .channels.guides import plan_guides
 from .channels.layout import plan_layout
@@ -67,9 +68,31 @@ class _Timer:
             self.timings[name] = self.timings.get(name, 0.0) + time.perf_counter() - t0
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """What every method starts from on one case: the planning environment and the candidate segments (functions
+    of the case and its seed only), with the seconds each took to build. Built once by :func:`prepare` and
+    passed to :func:`solve` for several methods on the same case (``jointopt compare``)."""
+
+    case: Case
+    env: Environment
+    cands: CandidateSet
+    timings_s: dict
+
+
+def prepare(case: Case) -> Prepared:
+    """The environment and candidates :func:`solve` builds first (the same streams of the case's seed)."""
+    seed = case.planner.seed
+    t0 = time.perf_counter()
+    env = build_environment(case, np.random.default_rng([seed, RNG_ENVIRONMENT]))
+    t1 = time.perf_counter()
+    cands = generate_candidates(case, env, rng=np.random.default_rng([seed, RNG_CANDIDATES]))
+    return Prepared(case, env, cands, {"environment": t1 - t0, "candidates": time.perf_counter() - t1})
+
+
 def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None, dose: bool = True,
           progress: Callable[[str, int, int, object], None] | None = None,
-          force: bool = False, dicom: bool = False) -> tuple[dict, Path | None]:
+          force: bool = False, dicom: bool = False, prepared: Prepared | None = None) -> tuple[dict, Path | None]:
     """Plan one case with one method; returns ``(plan dict, output directory or None)``.
 
     ``out_dir`` is written by :func:`jointopt.outdir.staged_output` (refused before any work if it holds files
@@ -83,7 +106,11 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
 
     ``dose=False`` skips the dose stage (dwell times stay null), for geometry-only runs. ``progress(kind, k, n,
     obj)`` is called with ``("stage", 0, 0, name)`` when a stage starts, and for ``rrt`` with ``("start", 0,
-    n_segments, None)`` and ``("segment", k, n_segments, PlanResult)`` per segment."""
+    n_segments, None)`` and ``("segment", k, n_segments, PlanResult)`` per segment.
+
+    ``prepared`` (:func:`prepare` of this very ``case``) supplies the environment and candidates instead of
+    building them again: the same objects this call would build, so the same plan; the plan's
+    ``timings_s`` then give their build times (what the stages cost this method)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     target = OutputTarget(Path(out_dir), "plan", case.name, method, force) if out_dir is not None else None
@@ -91,10 +118,16 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
         check_target(target)  # refuse before any work is done
     timer = _Timer((lambda name: progress("stage", 0, 0, name)) if progress else None)
     seed = case.planner.seed
-    with timer.stage("environment"):
-        env = build_environment(case, np.random.default_rng([seed, RNG_ENVIRONMENT]))
-    with timer.stage("candidates"):
-        cands = generate_candidates(case, env, rng=np.random.default_rng([seed, RNG_CANDIDATES]))
+    if prepared is not None:
+        if prepared.case is not case:
+            raise ValueError("solve(prepared=...): prepared for another case")
+        env, cands = prepared.env, prepared.cands
+        timer.timings.update(prepared.timings_s)
+    else:
+        with timer.stage("environment"):
+            env = build_environment(case, np.random.default_rng([seed, RNG_ENVIRONMENT]))
+        with timer.stage("candidates"):
+            cands = generate_candidates(case, env, rng=np.random.default_rng([seed, RNG_CANDIDATES]))
     if progress and method == "rrt":
         progress("start", 0, len(cands.segments), None)
     with timer.stage("channels"):

@@ -111,3 +111,21 @@ def test_failed_run_leaves_no_output(box_case, tmp_path, monkeypatch):
         solve(load_case(box_case), method="rrt", dose=False, out_dir=out)
     assert not out.exists()
     assert list((tmp_path / "o").iterdir()) == []
+
+
+def test_a_shared_environment_gives_the_same_plans(tmp_path):
+    """``prepare`` once, ``solve`` several methods from it (what ``jointopt compare`` does): each plan is the one
+    its own ``solve`` builds, its timings name the shared stages; a Prepared of another case is refused."""
+    from jointopt.pipeline import prepare
+
+    case = load_case(phantoms.write_narrow_case(tmp_path))
+    shared = prepare(case)
+    for method in ("linear", "rrt"):
+        alone, _ = solve(case, method=method, dose=False)
+        both, _ = solve(case, method=method, dose=False, prepared=shared)
+        assert both["channels"] == alone["channels"] and both["coverage"] == alone["coverage"]
+        assert both["verification"] == alone["verification"] and both["status"] == alone["status"] == "ok"
+        assert both["timings_s"]["environment"] == shared.timings_s["environment"] > 0
+    other = load_case(phantoms.write_narrow_case(tmp_path / "other"))
+    with pytest.raises(ValueError, match="another case"):
+        solve(other, method="linear", dose=False, prepared=shared)

@@ -11,7 +11,7 @@ import numpy as np
 from .outdir import OutputTarget, check_target, staged_output
 from ..evaluate import COVERAGE_NS, coverage_curve
 from ..geometry.meshes import grid_points_in_mesh
-from ..pipeline import COVERAGE_GRID_MM, solve
+from ..pipeline import COVERAGE_GRID_MM, prepare, solve
 from .plots import plot_coverage, plot_dvh, plot_layout
 
 CURVE_NS = (1, 12)
@@ -34,9 +34,12 @@ def run_compare(case, methods, out_root: Path, progress=None, *, force: bool = F
     for t in (*plan_targets.values(), target):
         check_target(t)
     plans = {}
+    shared = {}  # one environment and candidate set per case object, for all its methods (the same plans)
     for m, (c, method) in runs.items():
         t0 = time.perf_counter()
-        plan, _ = solve(c, method=method, out_dir=plan_targets[m].path, force=force)
+        if id(c) not in shared:
+            shared[id(c)] = prepare(c)
+        plan, _ = solve(c, method=method, out_dir=plan_targets[m].path, force=force, prepared=shared[id(c)])
         plan["_wall_s"] = time.perf_counter() - t0
         plans[m] = plan
         if progress:
