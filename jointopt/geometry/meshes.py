@@ -127,6 +127,7 @@ class _SliverRepair:
 
     def __init__(self, vertices, faces, bound_deg: float, tolerance_mm: float, flip_tolerance_mm: float):
         self.V = np.array(vertices, dtype=float)
+        self.V.flags.writeable = False
         self.F = [list(map(int, t)) for t in np.asarray(faces)]
         self.alive = np.ones(len(self.F), dtype=bool)
         self.he: dict[tuple[int, int], int] = {}
@@ -138,6 +139,8 @@ class _SliverRepair:
         self.flip_tol = flip_tolerance_mm
         self.collapsed = 0
         self.flipped = 0
+        self._angles: dict[tuple, float] = {}
+        self._normals: dict[tuple, np.ndarray] = {}
 
     def _link(self, fi):
         t = self.F[fi]
@@ -151,12 +154,24 @@ class _SliverRepair:
             self.he.pop((t[k], t[(k + 1) % 3]), None)
             self.vf[t[k]].discard(fi)
 
+    # vertices never move (a collapse removes one, a flip moves none), so a triangle's smallest angle and normal
+    # depend on its corner indices alone: cached by them (on a staircase import the repair asked 43 000 times
+    # for 6 000 triangles)
     def _angle(self, t) -> float:
-        return float(triangle_min_angles_deg(self.V, np.asarray([t]))[0])
+        key = tuple(t)
+        a = self._angles.get(key)
+        if a is None:
+            a = self._angles[key] = float(triangle_min_angles_deg(self.V, np.asarray([t]))[0])
+        return a
 
     def _normal(self, t) -> np.ndarray:
-        a, b, c = self.V[t]
-        return np.cross(b - a, c - a)
+        key = tuple(t)
+        n = self._normals.get(key)
+        if n is None:
+            a, b, c = self.V[t]
+            n = self._normals[key] = np.cross(b - a, c - a)
+            n.flags.writeable = False
+        return n
 
     def repair(self, max_passes: int = 20) -> None:
         for _ in range(max_passes):
