@@ -82,12 +82,18 @@ class Prepared:
 
 def prepare(case: Case) -> Prepared:
     """The environment and candidates :func:`solve` builds first (the same streams of the case's seed)."""
+    timer = _Timer()
+    env, cands = _environment_and_candidates(case, timer)
+    return Prepared(case, env, cands, dict(timer.timings))
+
+
+def _environment_and_candidates(case: Case, timer: _Timer):
     seed = case.planner.seed
-    t0 = time.perf_counter()
-    env = build_environment(case, np.random.default_rng([seed, RNG_ENVIRONMENT]))
-    t1 = time.perf_counter()
-    cands = generate_candidates(case, env, rng=np.random.default_rng([seed, RNG_CANDIDATES]))
-    return Prepared(case, env, cands, {"environment": t1 - t0, "candidates": time.perf_counter() - t1})
+    with timer.stage("environment"):
+        env = build_environment(case, np.random.default_rng([seed, RNG_ENVIRONMENT]))
+    with timer.stage("candidates"):
+        cands = generate_candidates(case, env, rng=np.random.default_rng([seed, RNG_CANDIDATES]))
+    return env, cands
 
 
 def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None, dose: bool = True,
@@ -124,10 +130,7 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
         env, cands = prepared.env, prepared.cands
         timer.timings.update(prepared.timings_s)
     else:
-        with timer.stage("environment"):
-            env = build_environment(case, np.random.default_rng([seed, RNG_ENVIRONMENT]))
-        with timer.stage("candidates"):
-            cands = generate_candidates(case, env, rng=np.random.default_rng([seed, RNG_CANDIDATES]))
+        env, cands = _environment_and_candidates(case, timer)
     if progress and method == "rrt":
         progress("start", 0, len(cands.segments), None)
     with timer.stage("channels"):
