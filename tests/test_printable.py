@@ -113,6 +113,27 @@ def test_written_files_pass_and_3mf_is_one_object_in_mm(written):
     assert 'unit="millimeter"' in model
 
 
+def test_the_same_implant_writes_the_same_files(written, tmp_path):
+    """Written again, every file is the same byte for byte: trimesh's 3MF carried fresh random UUIDs (and so a
+    different byte count in plan.json) on every run; they are now name-based, distinct, a function of the
+    geometry."""
+    import re
+    import uuid
+
+    p, d, names, axes = written
+    again = write_printable(p, tmp_path)
+    assert again == names
+    for name in names:
+        assert (tmp_path / name).read_bytes() == (d / name).read_bytes(), name
+    ids = re.findall(r'p:UUID="([^"]+)"', zipfile.ZipFile(d / IMPLANT_3MF).read("3D/3dmodel.model").decode())
+    assert len(ids) == len(set(ids)) == 3 and all(uuid.UUID(i).version == 5 for i in ids)
+    other = build_printable(box_mesh([30, 30, 41], [0, 0, 20.5]), axes, 2.5)
+    (tmp_path / "other").mkdir()
+    write_printable(other, tmp_path / "other")
+    model = zipfile.ZipFile(tmp_path / "other" / IMPLANT_3MF).read("3D/3dmodel.model").decode()
+    assert not set(ids) & set(re.findall(r'p:UUID="([^"]+)"', model))  # another geometry, other UUIDs
+
+
 def test_a_broken_file_on_disk_is_caught(written, tmp_path):
     """The check reads the file, not the mesh in memory: an open STL, one without lumens, or garbage fail."""
     p, d, names, axes = written

@@ -11,6 +11,11 @@ snapped to float32, zero-volume shells are dropped, and manifold3d checks that t
 """
 from __future__ import annotations
 
+import hashlib
+import io
+import re
+import uuid
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -208,11 +213,36 @@ def write_printable(p: Printable, directory: Path) -> list[str]:
     directory = Path(directory)
     names = [IMPLANT_STL, IMPLANT_3MF]
     p.implant.export(directory / IMPLANT_STL)
-    p.implant.export(directory / IMPLANT_3MF)
+    (directory / IMPLANT_3MF).write_bytes(reproducible_3mf(p.implant.export(file_type="3mf")))
     if p.lumens is not None:
         p.lumens.export(directory / CHANNELS_STL)
         names.append(CHANNELS_STL)
     return names
+
+
+_UUID_ATTR = re.compile(r'(p:UUID=")([0-9a-fA-F-]{36})(")')
+_UUID_NAMESPACE = uuid.UUID("6f1d5a3e-2c0b-5e7a-9a43-0d1f3b7c9e21")  # jointopt's namespace for 3MF object UUIDs
+
+
+def reproducible_3mf(data: bytes) -> bytes:
+    """A 3MF package with its production-extension UUIDs made a function of the geometry: trimesh writes a fresh
+    ``uuid4`` for the object, its build and its item, so the same implant gave a different file (and byte count
+    in plan.json) on every run. Each UUID becomes a name-based UUID (uuid5) of the model's SHA-256 with its UUIDs
+    blanked and its position; the entries, their order, dates and compression stay trimesh's."""
+    src = zipfile.ZipFile(io.BytesIO(data))
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as dst:
+        for info in src.infolist():
+            body = src.read(info.filename)
+            if info.filename.endswith(".model"):
+                text = body.decode("utf-8")
+                digest = hashlib.sha256(_UUID_ATTR.sub(r"\1\3", text).encode("utf-8")).hexdigest()
+                count = iter(range(10**9))
+                text = _UUID_ATTR.sub(lambda m: m.group(1) + str(uuid.uuid5(_UUID_NAMESPACE, f"{digest}:{next(count)}"))
+                                      + m.group(3), text)
+                body = text.encode("utf-8")
+            dst.writestr(info, body, compress_type=info.compress_type, compresslevel=5)
+    return out.getvalue()
 
 
 def _load(path: Path) -> trimesh.Trimesh:
