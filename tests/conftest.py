@@ -161,14 +161,14 @@ def rng():
     return np.random.default_rng(12345)
 
 
-#: the slowest modules' CPU seconds (``--durations=0``, 2026-12-17, this 2-core machine), only to start them first:
+#: the slowest modules' CPU seconds (``--durations``, 2026-12-17, this 2-core machine), only to start them first:
 #: xdist hands whole groups to the worker that is free, in collection order, so the long ones go first and the
 #: short ones fill the gaps at the end (longest-first scheduling); a module missing here just runs later
-SLOW_MODULES_S = {"test_needles": 45, "test_refine": 52, "test_dicom_import": 51, "test_clinical_dicom": 49,
-                  "test_compare": 46, "test_sweep": 40, "test_select": 37, "test_icis_gyn1": 30, "test_verify": 29,
-                  "test_dicom_cli": 25, "test_pipeline": 23, "test_guides": 17, "test_bench_script": 17,
-                  "test_refine_parallel": 13, "test_slicer": 12, "test_dose_stage": 11, "test_phantoms": 10,
-                  "test_report_html": 10}
+SLOW_MODULES_S = {"test_needles": 73, "test_sweep": 64, "test_clinical_dicom": 61, "test_compare": 54,
+                  "test_dicom_import": 48, "test_select": 46, "test_icis_gyn1": 40, "test_refine": 35,
+                  "test_pipeline": 29, "test_bench_script": 23, "test_slicer": 19, "test_refine_parallel": 19,
+                  "test_dicom_cli": 14, "test_printable": 14, "test_tg43_independent": 11, "test_dose_stage": 11,
+                  "test_phantoms": 10, "test_robustness": 9, "test_report_html": 9, "test_verify": 8}
 
 
 def pytest_configure(config):
