@@ -1,6 +1,8 @@
 """Tests of the DVH metrics (jointopt.dose.dvh) on analytic dose distributions."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -124,3 +126,18 @@ def test_validation():
         oar_metrics(np.array([np.nan]), 1.0, 1.0)
     with pytest.raises(ValueError):
         dose_at_volume(np.ones(3), 1.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), log2n=st.integers(4, 15))
+def test_mean_dose_does_not_depend_on_the_points_order(seed, log2n):
+    """The volume-weighted mean is an exact sum (math.fsum): the same bits in any order of the points, so on any
+    number of BLAS threads (np.dot's sum followed OpenBLAS's split and differed in the last bit between one and
+    two cores on gyn1). Equal voxels of 1/8 cm^3 and 2^k points keep the total itself exact in any order."""
+    rng = np.random.default_rng(seed)
+    d = rng.gamma(2.0, 4.0, 2 ** log2n)
+    m = target_metrics(d, 0.125, 7.0)["mean"]
+    for _ in range(3):
+        p = rng.permutation(len(d))
+        assert target_metrics(d[p], 0.125, 7.0)["mean"] == m
+    assert m == math.fsum(d * 0.125) / (0.125 * len(d))

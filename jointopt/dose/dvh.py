@@ -27,6 +27,8 @@ Conventions
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["coin", "cumulative_dvh", "dose_at_volume", "oar_metrics", "target_metrics", "volume_at_dose"]
@@ -97,7 +99,8 @@ def target_metrics(dose_gy, voxel_volume_cm3, prescription_gy) -> dict:
     out = {f"V{p}": 100.0 * float(w[d >= p / 100.0 * rx].sum()) / total for p in (100, 150, 200)}
     out["D90"] = _dose_at_cum(ds, cum, 0.90 * total)
     out["D98"] = _dose_at_cum(ds, cum, 0.98 * total)
-    out["mean"] = float(np.dot(d, w) / total)
+    # (an exact sum: np.dot splits the sum over OpenBLAS threads, so the mean's last bits followed the core count)
+    out["mean"] = math.fsum(d * w) / total
     out["volume_cm3"] = total
     out["prescription_gy"] = rx
     return out
