@@ -93,7 +93,7 @@ def rotated_copy(rs: Path, out: Path, deg: float, axis=(1.0, 0.3, 0.0)) -> np.nd
             elem = c.get_item(tag)  # the encoded value where it is still raw: no DSfloat per number
             vals = elem.value.decode("ascii").split("\\") if elem.is_raw else elem.value
             pts = np.array(vals, dtype=float).reshape(-1, 3)
-            set_encoded_ds(c, tag, ds_list((pts @ T[:3, :3].T + T[:3, 3]).ravel(), sig=8))
+            set_encoded_ds(c, tag, ds_list(pts @ T[:3, :3].T + T[:3, 3], sig=8))
     ds.save_as(out)
     return T
 

@@ -61,6 +61,7 @@ def ds(x: float, sig: int = 7) -> str:
 
 
 def ds_list(values, sig: int = 7) -> list[str]:
+    """:func:`ds` of every value of an array of any shape, flattened in C order."""
     return [ds(v, sig) for v in np.asarray(values, dtype=float).reshape(-1).tolist()]
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import io
+import itertools
 import re
 import uuid
 import zipfile
@@ -237,8 +238,8 @@ def reproducible_3mf(data: bytes) -> bytes:
             if info.filename.endswith(".model"):
                 text = body.decode("utf-8")
                 digest = hashlib.sha256(_UUID_ATTR.sub(r"\1\3", text).encode("utf-8")).hexdigest()
-                count = iter(range(10**9))
-                text = _UUID_ATTR.sub(lambda m: m.group(1) + str(uuid.uuid5(_UUID_NAMESPACE, f"{digest}:{next(count)}"))
+                k = itertools.count()
+                text = _UUID_ATTR.sub(lambda m: m.group(1) + str(uuid.uuid5(_UUID_NAMESPACE, f"{digest}:{next(k)}"))
                                       + m.group(3), text)
                 body = text.encode("utf-8")
             dst.writestr(info, body, compress_type=info.compress_type, compresslevel=5)

@@ -86,7 +86,7 @@ def _contour(geometric_type: str, points_mm: np.ndarray) -> Dataset:
     c.NumberOfContourPoints = len(points_mm)
     # ContourData as its encoded value (the files are explicit VR little endian, study.write): ~600 000 numbers
     # in a clinical structure set
-    set_encoded_ds(c, _CONTOUR_DATA, ds_list(np.asarray(points_mm, dtype=float).reshape(-1), COORD_SIG))
+    set_encoded_ds(c, _CONTOUR_DATA, ds_list(points_mm, COORD_SIG))
     return c
 
 
