@@ -66,7 +66,9 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
           dicom: bool = typer.Option(False, "--dicom", help="also write rtplan.dcm, rtstruct.dcm and rtdose.dcm "
                                                            "(needs dose; a failed plan is not exported)"),
           force: bool = typer.Option(False, "--force", help="replace jointopt's own files in --out even when other "
-                                                           "files are there (those are never touched)")):
+                                                           "files are there (those are never touched)"),
+          report: bool = typer.Option(True, help="write report.html (--no-report: skip its figures, a few "
+                                                 "seconds per plan)")):
     """Plan channels for a case and write plan.json, implant.stl, implant.3mf, channels.stl, summary.md,
     dwells.csv and report.html (and the DICOM RT files with --dicom).
 
@@ -98,7 +100,7 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
 
         try:
             plan, written = run(case, method=method, out_dir=out_dir, dose=dose, progress=progress, force=force,
-                                dicom=dicom)
+                                dicom=dicom, report=report)
         except CaseError as exc:
             _fail(str(exc))
     _print_plan(plan)

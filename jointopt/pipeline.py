@@ -98,7 +98,8 @@ def _environment_and_candidates(case: Case, timer: _Timer):
 
 def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None, dose: bool = True,
           progress: Callable[[str, int, int, object], None] | None = None,
-          force: bool = False, dicom: bool = False, prepared: Prepared | None = None) -> tuple[dict, Path | None]:
+          force: bool = False, dicom: bool = False, prepared: Prepared | None = None,
+          report: bool = True) -> tuple[dict, Path | None]:
     """Plan one case with one method; returns ``(plan dict, output directory or None)``.
 
     ``out_dir`` is written by :func:`jointopt.outdir.staged_output` (refused before any work if it holds files
@@ -106,7 +107,8 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
     always written (to a temporary directory without ``out_dir``) and checked as written. ``plan["status"]``
     is ``"ok"`` or ``"failed"`` with ``plan["failures"]`` (one line each).
 
-    With ``out_dir`` the plan's directory also gets summary.md, dwells.csv (the dwell table) and report.html;
+    With ``out_dir`` the plan's directory also gets summary.md, dwells.csv (the dwell table) and report.html
+    (``report=False``: no report.html, ``artifacts.report`` null; its figures are most of an rrt solve's time);
     ``dicom=True`` adds rtplan.dcm, rtstruct.dcm and rtdose.dcm (read back and checked against the plan; a
     failed plan or one without dwell times is not exported, and ``plan["dicom"]`` says why).
 
@@ -212,9 +214,10 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
             with timer.stage("report"):
                 write_dwell_csv(plan, stage / DWELLS_CSV)
                 plan["artifacts"]["dwell_table"] = DWELLS_CSV
-                plan["artifacts"]["report"] = REPORT_HTML
+                plan["artifacts"]["report"] = REPORT_HTML if report else None
                 plan["timings_s"] = dict(timer.timings)
-                (stage / REPORT_HTML).write_text(report_html(plan, case), encoding="utf-8")
+                if report:
+                    (stage / REPORT_HTML).write_text(report_html(plan, case), encoding="utf-8")
             plan["timings_s"] = dict(timer.timings)
             (stage / "summary.md").write_text(summary_markdown(plan) + "\n" + dwell_table_markdown(plan))
             write_plan_json(plan, stage)

@@ -45,7 +45,7 @@ def solved(tmp_path_factory):
     root = tmp_path_factory.mktemp("dicom_export")
     yaml_path = write_bent_canal_case(root)
     case = load_case(yaml_path)
-    plan, _ = solve(case, method="rrt", dose=True, out_dir=root / "out")
+    plan, _ = solve(case, method="rrt", dose=True, out_dir=root / "out", report=False)
     assert plan["status"] == "ok", plan["failures"]
     return root, yaml_path, case, plan
 

@@ -34,7 +34,7 @@ def _with_tandem(tmp: Path, tandem: dict | None = None, make=phantoms.write_narr
 def narrow_tandem(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("tandem")
     case = load_case(_with_tandem(tmp))
-    plan, out = solve(case, method="rrt", dose=True, out_dir=tmp / "plan")
+    plan, out = solve(case, method="rrt", dose=True, out_dir=tmp / "plan", report=False)
     return case, plan, out
 
 

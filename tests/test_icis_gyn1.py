@@ -18,7 +18,8 @@ ICIS = ROOT / "cases" / "gyn1_icis.yaml"
 def plans(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("gyn1_icis")
     case = load_case(ICIS)
-    out = {m: solve(case, method=m, out_dir=tmp / m) for m in ("ring", "optimized")}
+    # the report of a plan with a tandem and needles is drawn here; the ring's in the compare tests
+    out = {m: solve(case, method=m, out_dir=tmp / m, report=m != "ring") for m in ("ring", "optimized")}
     return case, out
 
 

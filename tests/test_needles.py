@@ -29,11 +29,11 @@ def _plans(tmp, make, *, implant_only: bool = True):
     directory)."""
     path = make(tmp)
     doc = yaml.safe_load(path.read_text())
-    implant_only = solve(load_case(path), method="optimized", out_dir=tmp / "implant_only")[0] if implant_only else None
+    implant_only = solve(load_case(path), method="optimized", out_dir=tmp / "implant_only", report=False)[0] if implant_only else None
     doc["interstitial"] = dict(ICIS)
     path.write_text(yaml.safe_dump(doc, sort_keys=False))
     case = load_case(path)
-    icis, out = solve(case, method="optimized", out_dir=tmp / "icis")
+    icis, out = solve(case, method="optimized", out_dir=tmp / "icis", report=False)  # (drawn in test_icis_gyn1)
     return case, implant_only, icis, out
 
 

@@ -162,3 +162,21 @@ def test_manifest_records_every_file(tmp_path):
     doc = json.loads((d / MANIFEST).read_text())
     assert doc["kind"] == "plan" and doc["case"] == "c" and doc["method"] == "rrt"
     assert sorted(doc["files"]) == ["plan.json", "summary.md"]
+
+
+def test_no_report_writes_every_other_file_and_verifies(tmp_path):
+    """``solve --no-report``: the plan's directory without report.html (``artifacts.report`` null), everything
+    else written, recorded in the manifest and verified as usual."""
+    from conftest import run_cli
+    from jointopt.testing.phantoms import write_narrow_case
+
+    d = tmp_path / "plan"
+    r = run_cli("solve", write_narrow_case(tmp_path / "case"), "--method", "rrt", "--no-report", "--out", d)
+    assert r.returncode == 0, r.stdout + r.stderr
+    names = {p.name for p in d.iterdir()}
+    assert "report.html" not in names
+    assert {"plan.json", "summary.md", "dwells.csv", "implant.stl", "implant.3mf", "channels.stl"} <= names
+    plan = json.loads((d / "plan.json").read_text())
+    assert plan["artifacts"]["report"] is None and plan["artifacts"]["dwell_table"] == "dwells.csv"
+    assert sorted(json.loads((d / MANIFEST).read_text())["files"]) == sorted(names - {MANIFEST})
+    assert run_cli("verify", d).returncode == 0

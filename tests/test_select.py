@@ -48,7 +48,7 @@ def test_column_generation_keeps_the_seed_layout_and_only_adds(small_case, tmp_p
     # a budget of one channel more than the seed's: the search must add exactly one channel and stop at BUDGET
     # (the small case leaves part of the tumour uncovered, so the first priced candidate pays)
     case = _with(small_case, max_channels=n_seed + 1)
-    plan, written = solve(case, method="optimized", out_dir=tmp_path / "cg")
+    plan, written = solve(case, method="optimized", out_dir=tmp_path / "cg", report=False)
     assert plan["verification"]["passed"], plan["verification"]["violations"]
     assert (tmp_path / "cg" / "plan.json").exists()
     sel = plan["selection"]

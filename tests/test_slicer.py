@@ -194,7 +194,7 @@ def placed(tmp_path_factory):
 
     tmp = tmp_path_factory.mktemp("slicer")
     case = load_case(write_narrow_case(tmp))
-    plan, out_dir = solve(case, method="rrt", dose=False, out_dir=tmp / "plan")
+    plan, out_dir = solve(case, method="rrt", dose=False, out_dir=tmp / "plan", report=False)
     mesh = trimesh.load(Path(out_dir) / "implant.stl", force="mesh")
     centre = _bed_centre_xy_mm(_ini_values(INI.read_text())["bed_shape"])
     T = base_down_transform(mesh.vertices, plan["case"]["entry"]["normal"], centre)

@@ -4,6 +4,7 @@ first task is resumed without touching that task's files; failing tasks record o
 one-line errors naming the key."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -89,6 +90,7 @@ def test_sweep_completes_and_verifies(first_sweep, cohort):
         assert case["channel"]["min_bend_radius_mm"] == r[GRID_KEY] and Path(case["implant"]["mesh"]).is_absolute()
         rec = json.loads((d / "task.json").read_text())
         assert rec["hash"].startswith(r["hash"]) and rec["verification"]["passed"] is True
+        assert (d / "report.html").is_file() and plan["artifacts"]["report"] == "report.html"
         assert r["V100_min_percent"] > 50 and r["channels"] >= 1 and r["total_dwell_time_s"] > 0
         assert r["D2cc_max_limit"] is not None and r["total_length_mm"] > 0
     # the written plan verifies on its own (the task directory is a plan directory)
@@ -143,7 +145,8 @@ def test_killed_sweep_resumes_and_failing_tasks_record_their_error(first_sweep, 
     implant.write_bytes(implant.read_bytes()[:200])  # truncated binary STL
     study = tmp_path / "study.yaml"
     cases = [str(cohort / "cases" / c) for c in CASES] + [str(broken / "broken.yaml")]
-    study.write_text(yaml.safe_dump({"cases": cases, "grid": {GRID_KEY: VALUES}, "methods": ["rrt"]}))
+    # report: false (an output option, not an input): the same task directories (hashes) as the first sweep's
+    study.write_text(yaml.safe_dump({"cases": cases, "grid": {GRID_KEY: VALUES}, "methods": ["rrt"], "report": False}))
     out = tmp_path / "out"
     log = open(tmp_path / "driver.log", "w")
     proc = subprocess.Popen([sys.executable, "-m", "jointopt.cli", "sweep", str(study), "--out", str(out),
@@ -189,6 +192,9 @@ def test_killed_sweep_resumes_and_failing_tasks_record_their_error(first_sweep, 
     assert [r["status"] for r in good] == ["ok"] * 4 and all(r["verified"] for r in good)
     # the same inputs give the same task directories and the same results as the first sweep
     assert _no_timings(good) == _no_timings(first.rows)
+    for r in good:  # every plan file but the report
+        assert not (out / r["hash"] / "report.html").exists() and (out / r["hash"] / "dwells.csv").is_file()
+        assert json.loads((out / r["hash"] / "plan.json").read_text())["artifacts"]["report"] is None
     assert len(bad) == 2 and resumed.failed == 2
     assert all(r["status"] == "error" and not r["verified"] and "\n" not in r["error"] for r in bad)
     r = bad[0]
@@ -214,6 +220,7 @@ def test_task_hash_is_stable_and_follows_the_inputs(cohort, tmp_path):
     t = study.tasks[0]
     assert t.input_hash() == load_study(cohort / "study.yaml").tasks[0].input_hash()
     assert len({x.input_hash() for x in study.tasks}) == 4
+    assert t.report is True and dataclasses.replace(t, report=False).input_hash() == t.input_hash()  # an output option
     moved = tmp_path / "moved"
     shutil.copytree(cohort, moved)  # paths do not enter the hash, the bytes do
     t2 = load_study(moved / "study.yaml").tasks[0]
@@ -240,6 +247,7 @@ def _study(tmp_path: Path, cohort: Path, **doc) -> Path:
     ({"methods": ["fast"]}, "methods"),
     ({"seeds": [-1]}, "seeds.0"),
     ({"seeds": [1.5]}, "seeds.0"),
+    ({"report": "no"}, "report"),
     ({"cases": ["nothing/*.yaml"]}, "cases.0"),
     ({"cases": ["missing.yaml"]}, "cases.0"),
     ({"cases": []}, "cases"),

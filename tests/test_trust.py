@@ -44,7 +44,7 @@ def test_wall_sharing_tumour_plans(tmp_path):
     tumour.export(path.parent / doc["targets"][0]["mesh"])
     case = load_case(path)
     assert any("clipped" in n and doc["targets"][0]["name"] in n for n in case.notes), case.notes
-    plan, out = solve(case, method="rrt", dose=False, out_dir=tmp_path / "o")
+    plan, out = solve(case, method="rrt", dose=False, out_dir=tmp_path / "o", report=False)
     assert plan["status"] == "ok", plan["failures"]
     assert plan["stats"]["dwell_positions"] > 0 and plan["verification"]["passed"]
     assert any("clipped" in n for n in plan["notes"])

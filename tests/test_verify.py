@@ -25,7 +25,7 @@ def solved(tmp_path_factory):
     """(case YAML, output directory) of one rrt plan with dwell times."""
     tmp = tmp_path_factory.mktemp("verify")
     case_path = write_narrow_case(tmp)
-    plan, out = solve(load_case(case_path), method="rrt", dose=True, out_dir=tmp / "plan")
+    plan, out = solve(load_case(case_path), method="rrt", dose=True, out_dir=tmp / "plan", report=False)
     assert plan["status"] == "ok" and len(plan["channels"]) >= 2
     assert all(c["dwell_times_s"] for c in plan["channels"])
     return case_path, out

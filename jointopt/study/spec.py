@@ -7,6 +7,7 @@ cases: [cohort/*.yaml, ../cases/gyn1.yaml]      # files or globs (a glob matchin
 grid: {channel.min_bend_radius_mm: [8, 10, 15], entry.radius_mm: [10, 12]}   # dotted case keys -> values
 methods: [rrt, optimized]
 seeds: [0, 1]                                   # optional; default: each case's own planner.seed
+report: true                                    # optional; false: no report.html in the task directories
 ```
 """
 from __future__ import annotations
@@ -39,6 +40,7 @@ class StudySpec(BaseModel):
     grid: dict[str, Annotated[list[Any], Field(min_length=1)]] = {}
     methods: list[str] = Field(min_length=1)
     seeds: list[SeedInt] | None = None
+    report: bool = Field(True, strict=True)
 
     @field_validator("methods")
     @classmethod
@@ -201,6 +203,6 @@ def load_study(path: str | Path) -> Study:
             params = tuple((k, freeze(v)) for (k, _), v in zip(grid, combo))
             for method in spec.methods:
                 for seed in (spec.seeds if spec.seeds is not None else [own_seed]):
-                    tasks.append(Task(case_path, params, method, int(seed)))
+                    tasks.append(Task(case_path, params, method, int(seed), report=spec.report))
     return Study(path.resolve(), cases, tuple((k, tuple(freeze(v) for v in vs)) for k, vs in grid),
                  tuple(spec.methods), None if spec.seeds is None else tuple(spec.seeds), tuple(tasks))

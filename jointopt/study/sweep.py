@@ -129,7 +129,7 @@ def _plan_into(stage: Path, task: Task, digest: str, case_text: str, load_case, 
         # the plan names its case relative to its own directory, where case.yaml is written below
         case = replace(case, path=Path(CASE_YAML))
         t = time.perf_counter()
-        plan, _ = solve(case, method=task.method, out_dir=stage, dose=True)
+        plan, _ = solve(case, method=task.method, out_dir=stage, dose=True, report=task.report)
         timings["solve"] = time.perf_counter() - t
         timings["stages"] = dict(plan.get("timings_s") or {})
         (stage / MANIFEST).unlink()  # solve's own manifest: the task's (written at commit) lists every file

@@ -117,12 +117,15 @@ def read_case_yaml(path: Path) -> dict:
 @dataclass(frozen=True, slots=True)
 class Task:
     """One plan of a sweep. ``case_path`` is absolute; ``params`` the grid's ``(dotted key, value)`` pairs in the
-    study's key order (values frozen: lists as tuples)."""
+    study's key order (values frozen: lists as tuples). ``report``: write report.html into the task's directory
+    (an output option, not an input: it is not in :meth:`inputs` or the hash, so a finished task is not planned
+    again for it)."""
 
     case_path: Path
     params: tuple[tuple[str, Any], ...]
     method: str
     seed: int
+    report: bool = True
 
     def case_dict(self) -> dict:
         """The derived case: the case file's mapping with the grid values set, ``planner.seed`` = the task's seed
