@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import subprocess
+import sys
 from pathlib import Path
 
 if os.environ.get("PYTEST_XDIST_WORKER"):  # one core per worker: no oversubscription by BLAS or the dose kernel
@@ -102,7 +103,6 @@ def run_cli(*args, cwd=None) -> subprocess.CompletedProcess:
     subprocess (``[sys.executable, "-m", "jointopt.cli", ...]``), as a user runs it."""
     import contextlib
     import io
-    import sys
 
     from jointopt import cli
 
@@ -176,6 +176,14 @@ def pytest_configure(config):
     # undid the longest-first order below: the one-test clinical chain (50 s) started last, alone, at the end
     if hasattr(config.option, "loadscopereorder"):
         config.option.loadscopereorder = False
+    # the xdist controller, before its workers start: compile the numba kernels once, in two processes, so that no
+    # worker (nor a CLI subprocess or a Dask worker they start) compiles them again from a cold cache (a fresh
+    # clone: ~27 s of compiling per process that plans; a warm cache: the imports, ~2 s)
+    if getattr(config.option, "numprocesses", None) and not os.environ.get("PYTEST_XDIST_WORKER"):
+        r = subprocess.run([sys.executable, "-m", "jointopt.warmup", "--processes", "2"], capture_output=True,
+                           text=True)
+        if r.returncode != 0:  # the tests then compile lazily, as without the warm-up; say why
+            print(f"jointopt.warmup failed (exit {r.returncode}): {r.stderr.strip()[-500:]}", file=sys.stderr)
 
 
 def pytest_collection_modifyitems(config, items):

@@ -47,6 +47,18 @@ def blocked(tmp_path_factory):
     return _plans(tmp_path_factory.mktemp("blocked"), phantoms.write_blocked_case, implant_only=False)
 
 
+def test_every_kernel_specialisation_is_warmed_up(parametrial):
+    """After two optimized plans (one with needles) in this process, every specialisation of the compiled kernels
+    is one :mod:`jointopt.warmup` lists (else the suite's warm-up misses it and each worker compiles it)."""
+    from jointopt.warmup import kernels
+
+    listed = kernels()
+    for disp, sigs in listed:
+        used = set(disp.signatures)
+        assert used <= set(map(tuple, sigs)), (disp, used - set(map(tuple, sigs)))
+    assert sum(bool(disp.signatures) for disp, _ in listed) >= len(listed) - 2  # (not vacuous: the plans ran them)
+
+
 def _needles(plan):
     return [c for c in plan["channels"] if c["kind"] == "needle"]
 
