@@ -103,11 +103,16 @@ def test_optimized_small_case_is_verified_and_logged(small_case, tmp_path):
 
 @pytest.mark.slow
 def test_optimized_with_refinement_is_verified(small_case, tmp_path):
-    spec = small_case.spec.model_copy(update={"selection": small_case.spec.selection.model_copy(update={"refine": True})})
+    # the sequential refinement only: the joint program (26 s here, 0.1 mm shorter) runs in the optimized plans
+    # of tests/test_needles.py and in tests/test_refine.py
+    spec = small_case.spec.model_copy(update={
+        "selection": small_case.spec.selection.model_copy(update={"refine": True}),
+        "refine": small_case.spec.refine.model_copy(update={"joint_max_pairs": 0})})
     case = small_case.__class__(small_case.name, small_case.description, small_case.path, spec, small_case.implant,
                                 small_case.voids, small_case.entry, small_case.targets, small_case.oars)
     plan, _ = solve(case, method="optimized", out_dir=None, dose=False)
     assert plan["verification"]["passed"], plan["verification"]["violations"]
     ref = plan["refinement"]
-    assert ref["mode"] in ("joint", "sequential") and len(ref["channels"]) == len(plan["channels"])
+    assert ref["mode"] == "sequential" and ref["joint_reason"].startswith("skipped")
+    assert len(ref["channels"]) == len(plan["channels"])
     assert "refine" in plan["timings_s"]
