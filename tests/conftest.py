@@ -164,11 +164,11 @@ def rng():
 #: the slowest modules' CPU seconds (``--durations``, 2026-12-17, this 2-core machine), only to start them first:
 #: xdist hands whole groups to the worker that is free, in collection order, so the long ones go first and the
 #: short ones fill the gaps at the end (longest-first scheduling); a module missing here just runs later
-SLOW_MODULES_S = {"test_needles": 73, "test_sweep": 64, "test_clinical_dicom": 61, "test_compare": 54,
-                  "test_dicom_import": 48, "test_select": 46, "test_icis_gyn1": 40, "test_refine": 35,
-                  "test_pipeline": 29, "test_bench_script": 23, "test_slicer": 19, "test_refine_parallel": 19,
-                  "test_dicom_cli": 14, "test_printable": 14, "test_tg43_independent": 11, "test_dose_stage": 11,
-                  "test_phantoms": 10, "test_robustness": 9, "test_report_html": 9, "test_verify": 8}
+SLOW_MODULES_S = {"test_needles": 67, "test_clinical_dicom": 61, "test_dicom_import": 58, "test_compare": 55,
+                  "test_refine": 48, "test_sweep": 46, "test_icis_gyn1": 33, "test_pipeline": 33,
+                  "test_bench_script": 28, "test_refine_parallel": 21, "test_dicom_cli": 18, "test_slicer": 18,
+                  "test_verify": 16, "test_select": 16, "test_printable": 14, "test_robustness": 13,
+                  "test_report_html": 12, "test_tg43_independent": 11, "test_phantoms": 10, "test_guides": 8}
 
 
 def pytest_configure(config):
