@@ -87,6 +87,8 @@ def main(argv=None) -> int:
     ap.add_argument("--processes", type=int, default=1, help="compile in this many processes (default 1)")
     ap.add_argument("--part", type=int, default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.processes < 1:
+        ap.error(f"--processes: expected a count >= 1, got {a.processes}")
     if a.part is not None:
         compile_kernels(a.part, a.processes)
         return 0
