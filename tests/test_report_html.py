@@ -233,6 +233,14 @@ def test_timings_recorded(bent):
         assert solve_s < 60 and report_s < 30, (name, solve_s, report_s)
 
 
+def test_figures_drawn_on_two_workers_give_the_same_page(bent, monkeypatch):
+    """The four figures are drawn on forked workers where the machine allows (jointopt.parallel): the page is
+    the one drawn in this process (the fixture's, JOINTOPT_WORKERS=1 in the test workers), byte for byte."""
+    monkeypatch.setenv("JOINTOPT_WORKERS", "2")
+    plan, page = bent["dose"]
+    assert report_html(plan, bent["case"]) == page
+
+
 # ------------------------------------------------------------------------------------------------ dwell table
 def _plan(channels, printable=None):
     return {"case": {"name": "synthetic"}, "method": "rrt", "status": "ok", "printable": printable,

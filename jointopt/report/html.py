@@ -26,6 +26,7 @@ from ..dose.tg43 import dose_gy
 from ..evaluate import COVERAGE_NS, coverage_curve
 from ..geometry.meshes import grid_points_in_mesh
 from ..geometry.vectors import perpendicular
+from ..parallel import fork_map
 from .dwell_table import dwell_rows, total_dwell_time_s
 from .plan_json import channel_numbers
 
@@ -122,11 +123,31 @@ def _png_uri(fig: Figure) -> str:
     return "data:image/png;base64," + base64.b64encode(out.getvalue()).decode("ascii")
 
 
-def _figure(fig_id: str, fig: Figure | None, alt: str, caption: str) -> str:
-    if fig is None:
+def _figure(fig_id: str, uri: str | None, alt: str, caption: str) -> str:
+    """The figure's ``<figure>`` (``uri``: its :func:`_png_uri`; None: a "not computed" line)."""
+    if uri is None:
         return f'<p class="na" id="{fig_id}-missing">{_esc(caption)}: not computed.</p>'
-    return (f'<figure><img id="{fig_id}" alt="{_esc(alt)}" src="{_png_uri(fig)}">'
+    return (f'<figure><img id="{fig_id}" alt="{_esc(alt)}" src="{uri}">'
             f"<figcaption>{_esc(caption)}</figcaption></figure>")
+
+
+def _drawn_figures(plan: dict, case) -> list[tuple[str | None, dict]]:
+    """``(PNG data URI or None, facts)`` of the layout, DVH, isodose and coverage figures, each built and drawn
+    on its own (on :func:`jointopt.parallel.fork_map`'s workers: the same bytes as in one process; matplotlib
+    is imported first, so that a worker inherits it)."""
+    import matplotlib.backends.backend_agg  # noqa: F401
+    import matplotlib.figure  # noqa: F401
+    import mpl_toolkits.mplot3d  # noqa: F401
+    import PIL.PngImagePlugin  # noqa: F401
+
+    builders = (lambda: (layout_figure(plan, case), {}), lambda: (dvh_figure(plan), {}),
+                lambda: isodose_figure(plan, case), lambda: coverage_figure(plan, case))
+
+    def draw(build):
+        fig, facts = build()
+        return (None if fig is None else _png_uri(fig)), facts
+
+    return fork_map(draw, builders)
 
 
 def _all_dwells(plan: dict):
@@ -556,8 +577,7 @@ def _warnings_section(plan: dict) -> str:
 def report_html(plan: dict, case: "Case") -> str:
     """The self-contained report.html of ``plan`` (a plan.json dict) for its ``case``."""
     title = f"{plan['case']['name']} — method {plan['method']}"
-    iso_fig, iso = isodose_figure(plan, case)
-    cov_fig, _ = coverage_figure(plan, case)
+    (layout_uri, _), (dvh_uri, _), (iso_uri, iso), (cov_uri, _) = _drawn_figures(plan, case)
     iso_caption = ("isodoses 50/100/150/200 % of the prescription in two orthogonal planes through the targets' "
                    "centroid, with the structures' outlines and the dwell positions")
     if iso:
@@ -570,16 +590,16 @@ def report_html(plan: dict, case: "Case") -> str:
         f"<p>method {_esc(plan['method'])}, seed {_esc(plan.get('seed'))}, case file {_esc(plan['case'].get('file'))}</p>",
         _status_section(plan), _facts_section(plan),
         '<h2 id="layout">Layout</h2>',
-        _figure("fig-layout", layout_figure(plan, case), "implant layout: channels, dwell positions and structures "
+        _figure("fig-layout", layout_uri, "implant layout: channels, dwell positions and structures "
                 "in two views", "implant (tan), targets (red; the OARs are in the isodose planes), channels numbered at their connectors, "
                 "dwell positions as dots, the entry zone as a black circle"),
         '<h2 id="dvh">Dose-volume histograms</h2>',
-        _figure("fig-dvh", dvh_figure(plan), "cumulative DVH per structure", "cumulative DVH per structure"),
+        _figure("fig-dvh", dvh_uri, "cumulative DVH per structure", "cumulative DVH per structure"),
         _dose_table_section(plan, case),
-        '<h2 id="isodose">Isodoses</h2>', _figure("fig-isodose", iso_fig, "isodose lines in two orthogonal planes "
+        '<h2 id="isodose">Isodoses</h2>', _figure("fig-isodose", iso_uri, "isodose lines in two orthogonal planes "
                                                   "through the targets", iso_caption),
         '<h2 id="coverage">Coverage Q(n, delta)</h2>',
-        _figure("fig-coverage", cov_fig, "coverage curves Q(n, delta) per target",
+        _figure("fig-coverage", cov_uri, "coverage curves Q(n, delta) per target",
                 "share of target points with n dwell positions within delta; dotted: the plan's radii"),
         _coverage_table(plan),
         _dwell_section(plan), _verification_section(plan), _warnings_section(plan),
