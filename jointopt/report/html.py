@@ -135,11 +135,10 @@ def _drawn_figures(plan: dict, case) -> list[tuple[str | None, dict]]:
     """``(PNG data URI or None, facts)`` of the layout, DVH, isodose and coverage figures, each built and drawn
     on its own (on :func:`jointopt.parallel.fork_map`'s workers: the same bytes as in one process; matplotlib
     is imported first, so that a worker inherits it)."""
-    import matplotlib.backends.backend_agg  # noqa: F401
-    import matplotlib.figure  # noqa: F401
-    import mpl_toolkits.mplot3d  # noqa: F401
-    import PIL.PngImagePlugin  # noqa: F401
+    import importlib
 
+    for name in ("matplotlib.backends.backend_agg", "matplotlib.figure", "mpl_toolkits.mplot3d", "PIL.PngImagePlugin"):
+        importlib.import_module(name)
     builders = (lambda: (layout_figure(plan, case), {}), lambda: (dvh_figure(plan), {}),
                 lambda: isodose_figure(plan, case), lambda: coverage_figure(plan, case))
 
