@@ -6,7 +6,8 @@ for an optimized plan with needles on this 2-core machine, paid by every process
 one has written the cache (both pytest-xdist workers, the Dask sweep workers, the CLI subprocesses).
 :func:`compile_kernels` compiles (or loads) the listed specialisations without running anything;
 ``python -m jointopt.warmup [--processes N]`` does it in N processes (the test suite's controller does it
-before its workers start). With a warm cache it costs the imports.
+before its workers start; the refinement compiles its own kernels this way before it forks its workers). With a
+warm cache it costs the imports.
 
 ``SIGNATURES`` must list every specialisation the package uses: a missing one is compiled lazily as before
 (correct, only slower); ``tests/test_needles.py`` checks the list against what a plan with needles compiled.
@@ -60,16 +61,18 @@ SIGNATURES = (
 )
 
 
-def kernels():
-    """``[(dispatcher, [argument types, ...]), ...]`` of :data:`SIGNATURES` (importing their modules)."""
-    return [(getattr(importlib.import_module(mod), name), sigs) for mod, name, sigs in SIGNATURES]
+def kernels(module: str | None = None):
+    """``[(dispatcher, [argument types, ...]), ...]`` of :data:`SIGNATURES` (of ``module`` only, when given),
+    importing their modules."""
+    return [(getattr(importlib.import_module(mod), name), sigs) for mod, name, sigs in SIGNATURES
+            if module is None or mod == module]
 
 
-def compile_kernels(part: int = 0, parts: int = 1) -> dict[str, float]:
+def compile_kernels(part: int = 0, parts: int = 1, *, module: str | None = None) -> dict[str, float]:
     """Compile (or load from the cache) every listed specialisation of the kernels ``part``, ``part + parts``,
-    ... of :data:`SIGNATURES`; returns the seconds per kernel."""
+    ... of :data:`SIGNATURES` (of ``module`` only, when given); returns the seconds per kernel."""
     out = {}
-    for k, (disp, sigs) in enumerate(kernels()):
+    for k, (disp, sigs) in enumerate(kernels(module)):
         if k % parts != part:
             continue
         t = time.perf_counter()

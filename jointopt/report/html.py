@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import base64
 import html
+import importlib
 import io
 from typing import TYPE_CHECKING
 
@@ -135,8 +136,6 @@ def _drawn_figures(plan: dict, case) -> list[tuple[str | None, dict]]:
     """``(PNG data URI or None, facts)`` of the layout, DVH, isodose and coverage figures, each built and drawn
     on its own (on :func:`jointopt.parallel.fork_map`'s workers: the same bytes as in one process; matplotlib
     is imported first, so that a worker inherits it)."""
-    import importlib
-
     for name in ("matplotlib.backends.backend_agg", "matplotlib.figure", "mpl_toolkits.mplot3d", "PIL.PngImagePlugin"):
         importlib.import_module(name)
     builders = (lambda: (layout_figure(plan, case), {}), lambda: (dvh_figure(plan), {}),

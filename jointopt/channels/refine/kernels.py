@@ -238,23 +238,4 @@ def scatter_add(values, index, out):  # pragma: no cover - compiled
             out[index[k]] += values[k]
 
 
-def warm_up() -> None:
-    """Compile (or load from numba's cache) every kernel, e.g. before worker processes fork."""
-    xa = np.array([0.0, 0.0, 1.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0])
-    none2 = np.empty((0, 0))
-    for moving, nv, nt in ((False, 5, len(FIXED_TRI)), (True, 12, len(MOVING_TRI))):
-        V = np.repeat((np.arange(nv, dtype=np.int64) % len(xa))[:, None], 2, axis=1)
-        D = np.zeros((11, 2))
-        D[3], D[8] = 4.0, 1.0
-        grad, hess = np.empty((2, nv)), np.empty((2, nt))
-        for mode in range(3):
-            pairs_eval(xa, V, D, moving, np.ones(2), np.empty(2), grad if mode == 1 else none2,
-                       hess if mode == 2 else none2, mode)
-    scatter_add(np.ones(2), np.array([0, -1], dtype=np.int64), np.empty(1))
-    coef = np.zeros(8 ** 3)
-    for degree, pad in ((3, 2), (1, 0)):
-        spline_eval(coef, np.array([8, 8, 8], dtype=np.int64), np.zeros(3), 1.0, degree, pad, np.full((1, 3), 3.5),
-                    np.empty(1), np.empty((1, 3)), np.empty((1, 6)), True)
-
-
-__all__ = ["spline_eval", "pairs_eval", "scatter_add", "warm_up", "MOVING_TRI", "FIXED_TRI"]
+__all__ = ["spline_eval", "pairs_eval", "scatter_add", "MOVING_TRI", "FIXED_TRI"]

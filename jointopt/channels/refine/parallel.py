@@ -30,7 +30,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ...parallel import can_fork, workers as project_workers
-from .kernels import warm_up
+from ...warmup import compile_kernels
 from .nlp import ChannelNLP
 from .rounds import ProgramTrace, _refine_one, _separation_violations
 
@@ -163,7 +163,7 @@ def refine_in_order(case, env, channels, segs, options, grid, fixed_axes, worker
     started: set = set()
     first, kept, rerun = 0, 0, 0
     _STATE["args"] = (case, env, channels, segs, options, grid)
-    warm_up()  # (the workers inherit the compiled kernels)
+    compile_kernels(module="jointopt.channels.refine.kernels")  # (the workers inherit the compiled kernels)
     try:
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork")) as pool:
             while first < n:
