@@ -16,7 +16,10 @@ really comes from there), alternating old, new, old, new ...; prints per-stage m
 Both sides get the same environment: this process's, plus --env, plus --cores N (JOINTOPT_DOSE_THREADS and the
 BLAS/OpenMP thread variables set to N; without it the thread settings are left as they are). --scale S also
 plans the case scaled by S about the implant's centroid (meshes and entry centre scaled, entry radius kept) on
-both sides and prints the dose stage's growth next to the growth in dose points.
+both sides and prints the dose stage's growth next to the growth in dose points. Before the timed runs, each
+tree's numba kernels are compiled into its own cache, untimed (`python -m jointopt.warmup` where the tree has
+it, else one untimed run where it uses numba): the archived tree's cache always starts cold, and its first run
+would otherwise pay the compilation inside its stages.
 """
 from __future__ import annotations
 
@@ -196,6 +199,29 @@ def run_driver(driver: Path, tree: Path, env: dict, extra: list[str]) -> dict:
     return res
 
 
+def _uses_numba(tree: Path) -> bool:
+    return any("numba" in f.read_text(errors="replace") for f in (tree / "jointopt").rglob("*.py"))
+
+
+def warm_up(tree: Path, env: dict, driver: Path, first_run: list[str], cores: int | None) -> dict:
+    """Before any timed run, compile ``tree``'s numba kernels into its own cache, so that neither side pays
+    compilation inside a timed stage (an archived tree's cache is always cold; the working tree's usually warm).
+    ``python -m jointopt.warmup`` where the tree has it; otherwise, where the tree uses numba, one untimed run of
+    the first measurement; otherwise nothing. Returns what was done and its wall time."""
+    t0 = time.perf_counter()
+    if (tree / "jointopt" / "warmup.py").is_file():
+        how = "jointopt.warmup"
+        p = subprocess.run([sys.executable, "-m", "jointopt.warmup", "--processes", str(max(1, min(2, cores or 2)))],
+                           cwd=tree, env=env, capture_output=True, text=True)
+        ok = p.returncode == 0
+    elif _uses_numba(tree):
+        how = "untimed run"
+        ok = "error" not in run_driver(driver, tree, env, first_run)
+    else:
+        return {"how": "none (no numba)", "wall_s": 0.0, "ok": True}
+    return {"how": how, "wall_s": time.perf_counter() - t0, "ok": ok}
+
+
 def _ratio(old, new):
     if old is None or new is None or not (old > 0 and new > 0) or not math.isfinite(old / new):
         return None
@@ -330,6 +356,11 @@ def against(args) -> int:
         print("threads: " + ", ".join(f"{k}={envs['new'].get(k, 'unset')}" for k in THREAD_VARS)
               + f"; cpus {os.cpu_count()}; load avg {os.getloadavg()[0]:.2f}")
         plan = [(rep, m, v, s) for rep in range(args.repeat) for m in args.methods for v in cases for s in SIDES]
+        warm = {s: warm_up(trees[s], envs[s], driver, ["--case", str(cases["base"][s]), "--method", args.methods[0]],
+                           args.cores) for s in SIDES}
+        print("numba warm-up (untimed): " + "; ".join(
+            f"{s} {w['how']} {w['wall_s']:.1f} s{'' if w['ok'] else ' (FAILED: its first run may compile)'}"
+            for s, w in warm.items()), flush=True)
         runs = []
         for i, (rep, m, v, s) in enumerate(plan, 1):
             extra = ["--case", str(cases[v][s]), "--method", m]
@@ -380,7 +411,7 @@ def against(args) -> int:
                 {"against": args.against, "old_commit": sha, "new_tree": str(ROOT), "methods": args.methods,
                  "repeat": args.repeat, "scale": args.scale, "cases": {v: {s: str(p) for s, p in c.items()}
                                                                       for v, c in cases.items()},
-                 "threads": {k: envs["new"].get(k) for k in THREAD_VARS}, "cpus": os.cpu_count(),
+                 "threads": {k: envs["new"].get(k) for k in THREAD_VARS}, "cpus": os.cpu_count(), "warm_up": warm,
                  "runs": runs, "dose_runs": dose_runs, "summary": summary}, indent=1))
             print(f"\nwrote {args.json}")
         failed = sum("error" in r for r in runs + dose_runs)

@@ -58,6 +58,10 @@ def test_against_head_measures_both_sides(tmp_path):
         ratio = stages[name]["old_over_new"]
         assert ratio is not None and math.isfinite(ratio) and ratio > 0, (name, stages[name])
     assert res["threads"]["JOINTOPT_DOSE_THREADS"] == "1"
+    # both trees' kernels compiled before any timed run (the archived tree's numba cache starts cold)
+    assert {s: (w["how"], w["ok"]) for s, w in res["warm_up"].items()} == {
+        "old": ("jointopt.warmup", True), "new": ("jointopt.warmup", True)}
+    assert "numba warm-up (untimed): old jointopt.warmup" in r.stdout
 
 
 def test_driver_refuses_a_jointopt_from_another_tree(tmp_path):
@@ -84,3 +88,25 @@ def test_scaled_case_scales_meshes_and_entry_about_the_implant_centroid(tmp_path
         assert s1.mesh.to_trimesh().volume == pytest.approx(1.5 ** 3 * s0.mesh.to_trimesh().volume, rel=1e-4)
     np.testing.assert_allclose(b.entry.center_mm, c + 1.5 * (np.asarray(a.entry.center_mm) - c), atol=1e-4)
     assert b.entry.radius_mm == a.entry.radius_mm
+
+
+def test_warm_up_compiles_a_tree_without_the_warmup_module_by_an_untimed_run(tmp_path):
+    """A revision older than jointopt.warmup that uses numba gets one untimed run of the first measurement; one
+    without numba gets nothing."""
+    bench = _bench_module()
+    tree = tmp_path / "tree"
+    (tree / "jointopt").mkdir(parents=True)
+    (tree / "jointopt" / "__init__.py").write_text("")
+    driver = tmp_path / "driver.py"
+    log = tmp_path / "ran.txt"
+    driver.write_text("import json, sys\n"
+                      f"open({str(log)!r}, 'a').write(' '.join(sys.argv[1:]) + '\\n')\n"
+                      "tree = sys.argv[sys.argv.index('--tree') + 1]\n"
+                      "print('BENCH_RESULT ' + json.dumps({'jointopt_file': tree + '/jointopt/__init__.py'}))\n")
+    env = dict(os.environ)
+    none = bench.warm_up(tree, env, driver, ["--case", "c.yaml", "--method", "rrt"], None)
+    assert none["how"] == "none (no numba)" and not log.exists()
+    (tree / "jointopt" / "k.py").write_text("import numba\n")
+    ran = bench.warm_up(tree, env, driver, ["--case", "c.yaml", "--method", "rrt"], None)
+    assert (ran["how"], ran["ok"]) == ("untimed run", True)
+    assert log.read_text().split() == ["--tree", str(tree), "--case", "c.yaml", "--method", "rrt"]
