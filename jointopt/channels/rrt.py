@@ -162,12 +162,14 @@ class ArcRRT:
             pts, tans = sample_arc(tree.P[i], tree.T[i], normal, kappa, length, o.check_spacing_mm)
             ok = self.validity.points_mask(pts[1:])
             if not ok.all() and kappa < self._kappa_max * 0.999:
-                # addition to the seed: turn as hard as allowed towards the sample instead
-                kappa = self._kappa_max
-                pts2, tans2 = sample_arc(tree.P[i], tree.T[i], normal, kappa, o.step_mm, o.check_spacing_mm)
+                # addition to the seed: turn as hard as allowed towards the sample instead (kept only when it
+                # gets further; the node then records that arc's curvature, else the steered one's: the channel
+                # is rebuilt from the recorded arcs, so they must be the arcs that were checked)
+                pts2, tans2 = sample_arc(tree.P[i], tree.T[i], normal, self._kappa_max, o.step_mm,
+                                         o.check_spacing_mm)
                 ok2 = self.validity.points_mask(pts2[1:])
                 if np.argmin(np.append(ok2, False)) > np.argmin(np.append(ok, False)):
-                    pts, tans, ok, length = pts2, tans2, ok2, o.step_mm
+                    pts, tans, ok, length, kappa = pts2, tans2, ok2, o.step_mm, self._kappa_max
             if not ok.all():
                 # extend until collision: keep the valid prefix when it is long enough to be worth a node
                 k = int(np.argmin(ok))  # first invalid sample (index into pts[1:])
@@ -214,7 +216,8 @@ class ArcRRT:
             chord = normalize(axis[1] - axis[0])
             if chord @ self.entry.inward < self.cos_alpha:
                 continue
-            if not _self_clear(axis, self.separation_mm):
+            # the whole channel, its dwell segment included (a segment near E may reach back toward the start)
+            if not _self_clear(np.vstack([axis, segment.tip_mm]), self.separation_mm):
                 continue
             return pieces
         return None
