@@ -24,38 +24,20 @@ import yaml
 
 from ..contours import _contours
 from ..geometry import frozen
-from ..geometry.meshes import from_manifold, to_manifold
 from ..records import MeshData, Structure
 from ..status import CaseError
 from .common import PATIENT_ATTRIBUTES, STUDY_ATTRIBUTES, sanitize
 from .contour_mesh import METHODS, StackMesh, contours_to_mesh
+from .entry import choose_entry
 from .rtstruct_read import CLOSED_PLANAR, Roi, StructureSet, read_structure_set
 
-#: the default entry disc's radius: the largest that fits in the face, less this margin, at most ENTRY_MAX_RADIUS_MM
-ENTRY_MARGIN_MM = 1.0
-ENTRY_MAX_RADIUS_MM = 12.0
-#: faces of the implant's hull whose normals lie within this angle form one flat side (coplanar "facet")
-FACET_ANGLE_DEG = 3.0
-#: only sides within this angle of the direction away from the targets are entry candidates
-ENTRY_CONE_DEG = 60.0
-#: a base whose normal differs from the contour planes' by more than this is a staircase (trimmed flat)
-STAIRCASE_ANGLE_DEG = 1.0
-#: the cut lies this much deeper than the staircase's steps (mm)
-TRIM_EXTRA_MM = 0.05
-#: a smooth implant's flat side: the faces facing the entry within this of the outermost one (mm)
-BASE_BAND_MM = 2.0
-#: ... and its plane refitted to the faces within this angle (deg) and these distances (mm) of the previous
-#: fit, while they keep this fraction of the side's area
-BASE_FIT_ANGLE_DEG = 1.0
-BASE_FIT_TOLERANCES_MM = (0.05, 0.01, 0.002)
-BASE_FIT_MIN_AREA = 0.25
-#: before a smooth implant is trimmed, its vertices are moved at least this fraction of its median edge length
-#: off the cut plane
-TRIM_CLEARANCE = 0.2
 #: the implant after trimming must keep its contour-stack volume within this
 TRIM_MAX_PERCENT = 5.0
 #: an imported mesh must reproduce its contour stack within this
 VOLUME_TOLERANCE_PERCENT = 3.0
+#: the share of a tissue structure reconstructed from contours that may overlap the implant (clipped); see
+#: :func:`import_overlap_allowance`
+IMPORT_OVERLAP_PERCENT = 25.0
 
 
 @dataclass(frozen=True)
@@ -175,221 +157,19 @@ def read_ct_series(ct_dir: Path, ss: StructureSet) -> CtSeries:
     return CtSeries(uid, frames.pop(), normal, thickness, len(images))
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Entry zone
-# ---------------------------------------------------------------------------------------------------------------
+def import_overlap_allowance(stacks: Sequence[StackMesh | None]):
+    """How much a tissue structure may overlap the implant when both were reconstructed from contours: a surface
+    rebuilt from planes ``s`` mm apart lies within about ``s`` of where its contours put it between the planes, so
+    two structures drawn on one boundary (a tumour on the vaginal wall, sharing the mould's contour) can overlap
+    by up to about the plane spacing after reconstruction, and a thin wall-sharing lesion by a large share of its
+    volume. The loader's defaults are meant for meshes taken at face value; the import allows the larger of its depth and the largest plane spacing of the stacks, and IMPORT_OVERLAP_PERCENT
+    of the structure (still refusing a structure mostly inside the implant: a mislabelled ROI)."""
+    from ..case import ContoursSpec
 
-def _side_direction(mesh: trimesh.Trimesh, away: np.ndarray) -> tuple[np.ndarray, float]:
-    """The outward normal of the flat side of ``mesh``'s convex hull that faces ``away``: hull faces whose
-    normals agree within FACET_ANGLE_DEG form a side; the side scoring highest on area x cos^4(angle to
-    ``away``) within ENTRY_CONE_DEG wins. Returns (unit normal, side area mm^2). The hull spans a staircase's
-    outer corners, which lie on a plane parallel to the true base."""
-    hull = mesh.convex_hull
-    normals = np.asarray(hull.face_normals)
-    areas = np.asarray(hull.area_faces)
-    dots = normals @ away
-    cand = np.flatnonzero(dots > np.cos(np.radians(ENTRY_CONE_DEG)))
-    if not len(cand):
-        raise CaseError("implant: no side of the implant faces away from the targets; give the entry zone "
-                        "(--entry-center/--entry-normal/--entry-radius)")
-    close = (normals[cand] @ normals[cand].T) > np.cos(np.radians(FACET_ANGLE_DEG))
-    side_area = close.astype(float) @ areas[cand]
-    score = side_area * np.clip(dots[cand], 0, 1) ** 4
-    best = int(np.argmax(score))
-    seed = normals[cand[best]]
-    # the side's exact plane: the largest coplanar facet of the hull near the seed's direction (a mean of the
-    # cluster's normals would lean toward the rounded edges around a flat base)
-    facets = [(float(a), n) for a, n in zip(hull.facets_area, hull.facets_normal) if n @ seed > np.cos(
-        np.radians(FACET_ANGLE_DEG))]
-    if facets:
-        n = max(facets, key=lambda x: x[0])[1]
-    else:
-        members = cand[close[best]]
-        n = (areas[members, None] * normals[members]).sum(axis=0)
-    return n / np.linalg.norm(n), float(side_area[best])
-
-
-def _flat_face(mesh: trimesh.Trimesh, normal: np.ndarray, level_mm: float | None = None):
-    """The largest planar facet of ``mesh`` with outward normal within FACET_ANGLE_DEG of ``normal`` (and, if
-    ``level_mm`` is given, lying at ``x . normal = level_mm`` within 0.01 mm): (face indices, area) or None."""
-    best = None
-    cos = np.cos(np.radians(FACET_ANGLE_DEG))
-    groups = [np.asarray(f) for f in mesh.facets]
-    single = np.setdiff1d(np.arange(len(mesh.faces)), np.concatenate(groups) if groups else [])
-    groups += [np.array([i]) for i in single if mesh.face_normals[i] @ normal > cos]
-    for faces in groups:
-        fn = mesh.face_normals[faces[0]]
-        if fn @ normal <= cos:
-            continue
-        if level_mm is not None and abs(float(mesh.triangles_center[faces[0]] @ normal) - level_mm) > 0.01:
-            continue
-        area = float(mesh.area_faces[faces].sum())
-        if best is None or area > best[1]:
-            best = (faces, area)
-    return best
-
-
-def _disc_in_face(mesh: trimesh.Trimesh, faces: np.ndarray) -> tuple[np.ndarray, float]:
-    """The face's area centroid (or, if that lies outside it, its triangle centre deepest inside) and the
-    distance from there to the face's boundary (mm)."""
-    tri = mesh.triangles[faces]
-    area = mesh.area_faces[faces]
-    centroid = (tri.mean(axis=1) * area[:, None]).sum(axis=0) / area.sum()
-    edges = np.sort(mesh.faces[faces][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    uniq, count = np.unique(edges, axis=0, return_counts=True)
-    boundary = mesh.vertices[uniq[count == 1]]  # (b, 2, 3)
-
-    def clearance(p: np.ndarray) -> np.ndarray:
-        a, b = boundary[:, 0], boundary[:, 1]
-        ab = b - a
-        t = np.clip(np.einsum("pj,bj->pb", p, ab) - (a * ab).sum(1), 0, None) / np.maximum((ab * ab).sum(1), 1e-18)
-        t = np.clip(t, 0, 1)
-        closest = a[None] + t[..., None] * ab[None]
-        return np.linalg.norm(p[:, None] - closest, axis=2).min(axis=1)
-
-    inside = trimesh.triangles.points_to_barycentric(tri, np.repeat(centroid[None], len(tri), axis=0))
-    if np.any(np.all(inside >= -1e-9, axis=1)):
-        return centroid, float(clearance(centroid[None])[0])
-    centres = tri.mean(axis=1)
-    c = clearance(centres)
-    k = int(np.argmax(c))
-    return centres[k], float(c[k])
-
-
-@dataclass(frozen=True)
-class EntryChoice:
-    center_mm: np.ndarray
-    normal: np.ndarray
-    radius_mm: float
-    how: str
-    implant: trimesh.Trimesh  # trimmed, if it was
-    removed_mm3: float
-
-
-def _base_plane(mesh: trimesh.Trimesh, b: np.ndarray) -> tuple[np.ndarray, float, bool]:
-    """The plane of a smooth surface's flat side facing ``b``: the faces whose normals lie within
-    FACET_ANGLE_DEG of ``b`` and within BASE_BAND_MM of the outermost such face, fitted (area-weighted least
-    squares) -> (unit outward normal, the lowest height of their corners along it, whether the side is already
-    exactly flat and outermost: the faces of the last fit in one plane within 1e-6 mm, nothing beyond it)."""
-    cos = np.cos(np.radians(FACET_ANGLE_DEG))
-    fn = np.asarray(mesh.face_normals)
-    centres = np.asarray(mesh.triangles_center)
-    cand = np.flatnonzero(fn @ b > cos)
-    if len(cand) < 3:
-        return b, float((mesh.vertices @ b).max()), False
-    h = centres[cand] @ b
-    faces = cand[h > h.max() - BASE_BAND_MM]
-    area = np.asarray(mesh.area_faces)
-    side = faces
-    n = b
-    for tol in (*BASE_FIT_TOLERANCES_MM, None):
-        # fit; then refit to the faces that lie in the fitted plane (not the rounded rim), as long as they keep
-        # BASE_FIT_MIN_AREA of the side
-        w = area[faces]
-        c = (centres[faces] * w[:, None]).sum(axis=0) / w.sum()
-        fit = np.linalg.svd((centres[faces] - c) * np.sqrt(w)[:, None], full_matrices=False)[2][-1]
-        fit = fit if fit @ b > 0 else -fit
-        if fit @ b < cos:  # a fit far from the hull's side: keep the side's normal
-            break
-        n = fit
-        if tol is None:
-            break
-        inner = faces[(fn[faces] @ n > np.cos(np.radians(BASE_FIT_ANGLE_DEG))) & (np.abs((centres[faces] - c) @ n) < tol)]
-        if len(inner) < 3 or area[inner].sum() < BASE_FIT_MIN_AREA * area[side].sum():
-            break
-        faces = inner
-    plane = mesh.vertices[np.unique(mesh.faces[faces])] @ n
-    flat = bool(plane.max() - plane.min() < 1e-6 and (mesh.vertices @ n).max() < plane.max() + 1e-6)
-    return n, float((mesh.vertices[np.unique(mesh.faces[side])] @ n).min()), flat
-
-
-def _clear_of_plane(mesh: trimesh.Trimesh, b: np.ndarray, level_mm: float) -> trimesh.Trimesh:
-    """``mesh`` with the vertices that lie within TRIM_CLEARANCE x the median edge length of the plane
-    ``x . b = level_mm`` moved along ``b`` to that distance from it (on their side), so that the cut meets no
-    edge near its end (which would leave needle triangles)."""
-    eps = TRIM_CLEARANCE * float(np.median(mesh.edges_unique_length))
-    h = mesh.vertices @ b - level_mm
-    near = np.abs(h) < eps
-    if not near.any():
-        return mesh
-    v = np.array(mesh.vertices)
-    v[near] += (np.where(h[near] < 0, -eps, eps) - h[near])[:, None] * b
-    return trimesh.Trimesh(v, mesh.faces, process=False)
-
-
-def choose_entry(implant: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], *, stack_normal: np.ndarray | None,
-                 stack_thickness_mm: float | None, center=None, normal=None, radius_mm: float | None = None,
-                 smooth: bool = False) -> EntryChoice:
-    """The entry zone (given, or the default: the flat face away from the targets) and the implant, trimmed to a
-    flat entry plane when its base is a staircase of contours oblique to it, or (``smooth``: a surface
-    reconstructed from contours, :mod:`.surface`) always, just inside its flat side, which makes that side
-    exactly flat."""
-    given = center is not None
-    if given:
-        b = _unit(normal, "--entry-normal")
-        how = "given"
-    else:
-        vol = np.array([t.volume for t in targets])
-        tc = (np.array([t.center_mass for t in targets]) * vol[:, None]).sum(axis=0) / vol.sum()
-        away = implant.center_mass - tc
-        if np.linalg.norm(away) < 1e-6:
-            raise CaseError("implant: its centroid coincides with the targets'; give the entry zone "
-                            "(--entry-center/--entry-normal/--entry-radius)")
-        away = away / np.linalg.norm(away)
-        b, _ = _side_direction(implant, away)
-        how = (f"default: the flat side of the implant facing away from the targets (direction [{away[0]:.3f}, "
-               f"{away[1]:.3f}, {away[2]:.3f}]), its normal {np.degrees(np.arccos(np.clip(b @ away, -1, 1))):.1f} "
-               "deg from it")
-    staircase = stack_normal is not None and abs(float(stack_normal @ b)) < np.cos(np.radians(STAIRCASE_ANGLE_DEG))
-    smooth = bool(smooth and stack_normal is not None)
-    removed = 0.0
-    level = None
-    flat = False
-    if smooth and not given:
-        b, lowest, flat = _base_plane(implant, b)
-    if (smooth and not flat) or staircase:
-        heights = implant.vertices @ b
-        if given:
-            level = float(np.asarray(center, dtype=float) @ b)
-        elif smooth:
-            level = lowest - TRIM_EXTRA_MM
-        else:
-            step = float(stack_thickness_mm or 0.0) * abs(float(stack_normal @ b))
-            level = float(heights.max()) - step - TRIM_EXTRA_MM
-        if smooth:
-            implant = _clear_of_plane(implant, b, level)
-        m = to_manifold(implant)
-        trimmed = m.trim_by_plane((-b).tolist(), -level)
-        if trimmed.is_empty():
-            raise CaseError("implant: trimming its staircase base to the entry plane leaves nothing")
-        removed = float(m.volume() - trimmed.volume())
-        implant = from_manifold(trimmed)
-        tilt = np.degrees(np.arccos(min(1.0, abs(float(stack_normal @ b)))))
-        if smooth:
-            how += (f"; the surface reconstructed from the contours (planes {tilt:.1f} deg to the base) trimmed "
-                    f"flat just inside its base, at {level:.3f} mm along the entry normal")
-        else:
-            how += (f"; the base was a staircase (contour planes {tilt:.1f} deg oblique to it), trimmed flat at "
-                    f"{level:.3f} mm along the entry normal")
-    if given:
-        return EntryChoice(np.asarray(center, dtype=float), b, float(radius_mm), how, implant, removed)
-    face = _flat_face(implant, b, level)
-    if face is None:
-        raise CaseError("implant: no flat face on the side away from the targets; give the entry zone "
-                        "(--entry-center/--entry-normal/--entry-radius)")
-    faces, _ = face
-    c, clear = _disc_in_face(implant, faces)
-    fn = implant.face_normals[faces]
-    n = (implant.area_faces[faces, None] * fn).sum(axis=0)
-    n = n / np.linalg.norm(n)
-    c, _, _ = trimesh.proximity.closest_point(implant, c[None])
-    r = min(ENTRY_MAX_RADIUS_MM, clear - ENTRY_MARGIN_MM)
-    if r <= 0:
-        raise CaseError(f"implant: its flat face away from the targets is too small for an entry disc (a disc of "
-                        f"{clear:.2g} mm radius fits); give the entry zone (--entry-center/--entry-normal/--entry-radius)")
-    return EntryChoice(c[0], n, float(r), how + f"; centre = the face's centroid, radius {r:.2f} mm "
-                       f"(the face holds {clear:.2f} mm, less {ENTRY_MARGIN_MM:g} mm, at most {ENTRY_MAX_RADIUS_MM:g})",
-                       implant, removed)
+    spacing = max([float(s.thickness_max_mm) for s in stacks if s is not None] or [0.0])
+    spec = ContoursSpec()
+    return ContoursSpec(max_overlap_depth_mm=max(spec.max_overlap_depth_mm, spacing),
+                        max_overlap_percent=max(spec.max_overlap_percent, IMPORT_OVERLAP_PERCENT))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -568,7 +348,8 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
                          d2cc_limit_gy=gy if role == "oar" else None) for role, _, gy, n_, s in tissue]
     t_structs = [s for s, t in zip(structs, tissue) if t[0] == "target"]
     o_structs = [s for s, t in zip(structs, tissue) if t[0] == "oar"]
-    t_out, o_out, noted = _contours(t_structs, o_structs, implant_out, ContoursSpec(), label)
+    t_out, o_out, noted = _contours(t_structs, o_structs, implant_out,
+                                    import_overlap_allowance([t[4] for t in tissue] + [implant_stack]), label)
     notes.extend(x.note for x in noted)
     clipped = {s.name: s.mesh.to_trimesh() for s in (*t_out, *o_out)}
 
