@@ -32,6 +32,13 @@ class Tolerances:
 
 TOL = Tolerances()
 
+#: the implant's base around the entry disk: faces whose outward normals lie within BASE_NORMAL_DEG of the entry
+#: normal and whose corners lie within BASE_PLANE_TOLERANCE_MM of the entry plane (the tolerance a case's entry
+#: centre may lie off the surface: a mesh from a segmentation is flat only to a few hundredths or tenths of a
+#: millimetre there, its faces tilted by degrees)
+BASE_NORMAL_DEG = 45.0
+BASE_PLANE_TOLERANCE_MM = 0.5
+
 #: exemption radius around the entry disk, in units of the required wall clearance: the base surface within
 #: ``entry.radius_mm + clearance`` of the entry centre is where lumens pierce the base and is not a wall.
 ENTRY_EXEMPT_EXTRA_CLEARANCES = 1.0
@@ -112,6 +119,12 @@ REFINE_JOINT_SEED = "sequential"  # the joint program starts from the sequential
 #: the clearance grid's measured interpolation error (a sample maximum) is multiplied by this before it becomes
 #: the planner's margin: a sample maximum underestimates the true maximum
 GRID_ERROR_SAFETY_FACTOR = 1.25
+#: the clearance grid is refined (jointopt.channels.environment) while its error is above this many requested
+#: spacings (0.375 mm at the default 0.75 mm), within GRID_MAX_NODES nodes (about 64 MB of float64 values; the
+#: build's temporaries take about 8 times that) and GRID_REFINE_MAX_ROUNDS refinements
+GRID_ERROR_ALLOWANCE_SPACINGS = 0.5
+GRID_MAX_NODES = 8_000_000
+GRID_REFINE_MAX_ROUNDS = 3
 
 # ------------------------------------------------------------------ dose optimization defaults
 # The user-facing defaults are case.DoseSpec / case.SelectionSpec; these are the numbers they hold, defined once

@@ -17,13 +17,16 @@ import numpy as np
 import trimesh
 from scipy import ndimage
 
-from ..constants import ENTRY_EXEMPT_EXTRA_CLEARANCES, GRID_ERROR_SAFETY_FACTOR, OBSTACLE_SPACING_MM
+from ..constants import (BASE_NORMAL_DEG, BASE_PLANE_TOLERANCE_MM, ENTRY_EXEMPT_EXTRA_CLEARANCES,
+                         GRID_ERROR_SAFETY_FACTOR, OBSTACLE_SPACING_MM)
 from ..geometry._trilinear import trilinear_at
 from ..records import EntryZone, MeshData
 from ._kernels import all_ok as _all_ok, build_grid as _build_grid, first_ok as _first_ok, mask as _mask
 from ._kernels import min_distance as _min_distance
 
 _BIG = 1e3
+#: at most this many draws of candidate points for the grid's error measurement
+ERROR_SAMPLE_ROUNDS = 8
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,8 +62,10 @@ class WallModel:
         if near.any():
             Pn = P[near]
             d_wall = _unsigned(Pn, self.wall_vertices, self.wall_faces, B)
-            # (1e-6 mm: points on the base plane count as inside despite round-off, e.g. after a rigid transform)
-            in_slab = (h[near] <= 1e-6) & (radial[near] <= self.exempt_radius_mm)
+            # the slab under the exempt disk, up to BASE_PLANE_TOLERANCE_MM above the entry plane, counts as inside:
+            # points on the plane despite round-off (a rigid transform), and between the plane and a base surface
+            # that lies a little inside it (a mesh flat only to within that tolerance)
+            in_slab = (h[near] <= BASE_PLANE_TOLERANCE_MM) & (radial[near] <= self.exempt_radius_mm)
             value[near] = np.where((value[near] > -1e-6) | in_slab, d_wall, value[near])
         for V, F in self.void_meshes:
             lo = V.min(axis=0) - B
@@ -88,7 +93,11 @@ def build_wall_model(implant: MeshData, voids: tuple[MeshData, ...], entry: Entr
     fn = tm.face_normals
     c = entry.center_mm
     fh = ((V[F] - c) @ entry.inward)  # (f, 3) heights of face vertices
-    on_base = (fn @ entry.normal > 1 - 1e-6) & (np.abs(fh).max(axis=1) < 1e-4 * max(1.0, tm.scale))
+    # the base: faces facing out along the entry normal (within BASE_NORMAL_DEG) with every corner within
+    # BASE_PLANE_TOLERANCE_MM of the entry plane: a mesh from a segmentation is flat there only to a few
+    # hundredths or tenths of a millimetre, and its faces tilt by degrees; an exactly flat base is the special case
+    on_base = ((fn @ entry.normal > np.cos(np.radians(BASE_NORMAL_DEG)))
+               & (np.abs(fh).max(axis=1) <= BASE_PLANE_TOLERANCE_MM))
     near = on_base.copy()
     if on_base.any():
         closest = trimesh.triangles.closest_point(V[F[on_base]], np.repeat(c[None], int(on_base.sum()), 0))
@@ -128,9 +137,20 @@ class ClearanceField:
         return np.array([self.origin_mm, hi])
 
 
+def grid_nodes(walls: WallModel, spacing_mm: float) -> int:
+    """How many nodes :func:`build_clearance_field` puts in the grid of this spacing."""
+    lo = walls.implant_vertices.min(axis=0) - 2 * spacing_mm
+    hi = walls.implant_vertices.max(axis=0) + 2 * spacing_mm
+    return int(np.prod(np.ceil((hi - lo) / spacing_mm).astype(int) + 1))
+
+
 def build_clearance_field(walls: WallModel, *, spacing_mm: float, band_mm: float,
-                          rng: np.random.Generator, n_error_samples: int = 4000) -> ClearanceField:
-    """Grid over the implant's box (+2 nodes), exact values at the nodes, error measured near the walls."""
+                          rng: np.random.Generator, n_error_samples: int = 4000,
+                          decision_mm: float | None = None) -> ClearanceField:
+    """Grid over the implant's box (+2 nodes), exact values at the nodes, error measured near the walls: where
+    the grid can change a decision, i.e. where it reads at least ``decision_mm`` (the least clearance any
+    planner asks of it) less one spacing. Deeper in the walls (a thin wedge of a mould, the slab under the
+    entry disk) an error changes nothing: every planner rejects those points whatever the grid reads."""
     lo = walls.implant_vertices.min(axis=0) - 2 * spacing_mm
     hi = walls.implant_vertices.max(axis=0) + 2 * spacing_mm
     shape = np.ceil((hi - lo) / spacing_mm).astype(int) + 1
@@ -139,11 +159,19 @@ def build_clearance_field(walls: WallModel, *, spacing_mm: float, band_mm: float
     values = walls.clearance_mm(grid, band_mm=band_mm, grid_shape=tuple(shape)).reshape(shape)
     field = ClearanceField(lo, float(spacing_mm), values, float(band_mm), 0.0, walls)
     # measure the interpolation error where it matters: points whose clearance is near the band's inner part
-    pts = lo + rng.random((n_error_samples * 4, 3)) * (hi - lo)
-    approx = field(pts)
-    # (only where axes may go: on or above the base plane; below it the slab is a deliberate discontinuity)
-    sel = (np.abs(approx) < band_mm - spacing_mm) & (walls.height_mm(pts) >= 0)
-    pts = pts[sel][:n_error_samples]
+    # (only where axes may go: on or above the base plane; below it the slab is a deliberate discontinuity), and
+    # where the grid can change a decision; up to ERROR_SAMPLE_ROUNDS draws until there are n_error_samples
+    found = []
+    for _ in range(ERROR_SAMPLE_ROUNDS):
+        pts = lo + rng.random((n_error_samples * 4, 3)) * (hi - lo)
+        approx = field(pts)
+        sel = (np.abs(approx) < band_mm - spacing_mm) & (walls.height_mm(pts) >= 0)
+        if decision_mm is not None:
+            sel &= approx >= decision_mm - spacing_mm
+        found.append(pts[sel])
+        if sum(len(f) for f in found) >= n_error_samples:
+            break
+    pts = np.vstack(found)[:n_error_samples]
     err = float(np.abs(field(pts) - walls.clearance_mm(pts, band_mm=band_mm)).max()) if len(pts) else spacing_mm
     # a sample maximum underestimates the true maximum: keep a safety factor
     return ClearanceField(lo, float(spacing_mm), values, float(band_mm), GRID_ERROR_SAFETY_FACTOR * err, walls)

@@ -327,3 +327,62 @@ def grid_points_in_mesh(mesh: trimesh.Trimesh, spacing_mm: float) -> np.ndarray:
     if len(pts) == 0:
         pts = np.asarray(mesh.centroid)[None]
     return pts
+
+
+def _segments_cross_triangles(p0: np.ndarray, p1: np.ndarray, tri: np.ndarray, eps: float = 1e-12) -> np.ndarray:
+    """Does segment ``p0[i] -> p1[i]`` meet triangle ``tri[i]`` (k, 3, 3)? (Moller-Trumbore, vectorized; touching
+    the triangle's edge or with an end point within ``eps`` counts; a segment in the triangle's plane does not.)"""
+    d = p1 - p0
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    h = np.cross(d, e2)
+    a = np.einsum("ij,ij->i", e1, h)
+    ok = np.abs(a) > eps
+    f = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
+    s = p0 - tri[:, 0]
+    u = f * np.einsum("ij,ij->i", s, h)
+    q = np.cross(s, e1)
+    v = f * np.einsum("ij,ij->i", d, q)
+    t = f * np.einsum("ij,ij->i", e2, q)
+    tol = 1e-9
+    return ok & (u >= -tol) & (v >= -tol) & (u + v <= 1 + tol) & (t >= -tol) & (t <= 1 + tol)
+
+
+def self_intersections(vertices: np.ndarray, faces: np.ndarray, *, max_report: int = 10) -> np.ndarray:
+    """Pairs of triangles of a mesh that cross each other (no shared corner), ``(k, 2)`` face indices, at most
+    ``max_report``. Broad phase: triangles whose bounding spheres overlap (a KD-tree on the centres); narrow
+    phase: an edge of one crossing the other (exact for triangles that are not coplanar)."""
+    from scipy.spatial import cKDTree
+
+    V = np.asarray(vertices, dtype=np.float64)
+    F = np.asarray(faces, dtype=np.int64)
+    tri = V[F]
+    c = tri.mean(axis=1)
+    r = np.linalg.norm(tri - c[:, None], axis=2).max(axis=1)
+    # (the few large triangles, such as a trimmed flat face's fan, each query their own neighbourhood; the
+    # many small ones are paired among themselves)
+    big = r > 4.0 * float(np.median(r))
+    tree = cKDTree(c)
+    small_r = float(r[~big].max()) if (~big).any() else 0.0
+    pairs = [tree.query_pairs(2.0 * small_r, output_type="ndarray")] if small_r > 0 else []
+    for i in np.flatnonzero(big):
+        j = np.asarray(tree.query_ball_point(c[i], r[i] + float(r.max())), dtype=np.int64)
+        j = j[j != i]
+        pairs.append(np.column_stack([np.minimum(i, j), np.maximum(i, j)]))
+    pairs = np.unique(np.vstack(pairs), axis=0) if pairs else np.zeros((0, 2), dtype=np.int64)
+    if len(pairs) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    a, b = pairs[:, 0], pairs[:, 1]
+    near = np.linalg.norm(c[a] - c[b], axis=1) <= r[a] + r[b]
+    shared = (F[a][:, :, None] == F[b][:, None, :]).any(axis=(1, 2))
+    pairs = pairs[near & ~shared]
+    out = []
+    for s in range(0, len(pairs), 200_000):
+        p = pairs[s:s + 200_000]
+        hit = np.zeros(len(p), dtype=bool)
+        for x, y in ((p[:, 0], p[:, 1]), (p[:, 1], p[:, 0])):
+            for i, j in ((0, 1), (1, 2), (2, 0)):
+                hit |= _segments_cross_triangles(tri[x, i], tri[x, j], tri[y])
+        out.append(p[hit])
+        if sum(len(o) for o in out) >= max_report:
+            break
+    return np.vstack(out)[:max_report] if out else np.zeros((0, 2), dtype=np.int64)

@@ -80,7 +80,11 @@ def plan_record(case, method: str, layout, cands, env) -> dict:
         "stats": {"segments": len(layout.segments), "reached": len(layout.channels), "dwell_positions": n_dwell,
                   "marked_faces": cands.marked_faces, "marked_voxels": int(len(cands.voxel_points_mm)),
                   "voxels_covered_fraction": cands.coverage_fraction,
-                  "clearance_grid_error_mm": env.field.error_mm, "planner_margin_mm": env.margin_mm},
+                  "clearance_grid_error_mm": env.field.error_mm, "planner_margin_mm": env.margin_mm,
+                  "clearance_grid": None if env.grid is None else {
+                      "spacings_mm": list(env.grid.spacings_mm), "errors_mm": list(env.grid.errors_mm),
+                      "allowance_mm": env.grid.allowance_mm, "within": env.grid.within,
+                      "mesh_problems": list(env.grid.problems)}},
         "channels": [channel_dict(c) for c in layout.channels],
         "segments": [segment_dict(s) for s in layout.segments],
         "unreached": [{"segment": int(s), "reason": r} for s, r in layout.unreached],
