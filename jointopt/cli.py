@@ -149,6 +149,10 @@ def _print_plan(plan: dict) -> None:
                   f"time {sum(plan['timings_s'].values()):.1f} s; status {plan['status']}")
     if pr is not None:
         console.print(pr["orientation"]["guidance"], markup=False, soft_wrap=True)
+    from .advice import warning_lines
+
+    for line in warning_lines(plan):
+        err_console.print(f"warning: {line}", markup=False, highlight=False, soft_wrap=True)
 
 
 @app.command()

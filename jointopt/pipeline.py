@@ -13,8 +13,9 @@ from typing import Callable
 
 import numpy as np
 
-from .constants import RNG_CANDIDATES, RNG_ENVIRONMENT
+from .constants import GRID_ERROR_ALLOWANCE_SPACINGS, RNG_CANDIDATES, RNG_ENVIRONMENT
 
+from .advice import plan_warnings
 from .candidates import CandidateSet, generate_candidates
 from .dose.stage import plan_dose
 from .case import Case
@@ -39,10 +40,6 @@ METHODS = ("ring", "linear", "rrt", "optimized")
 #: methods whose channels are printed into the implant (and so must pass verification)
 PRINTED = ("linear", "rrt", "optimized")
 
-#: a clearance grid error above this many grid spacings fails the plan (inside/outside is broken), above
-#: GRID_ERROR_WARN_SPACINGS it is reported in the notes
-GRID_ERROR_MAX_SPACINGS = 1.0
-GRID_ERROR_WARN_SPACINGS = 0.5
 
 #: files every written plan directory gets besides plan.json, summary.md and the printable files
 DWELLS_CSV = "dwells.csv"
@@ -203,10 +200,8 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
                              "implant_3mf": IMPLANT_3MF if IMPLANT_3MF in names else None,
                              "channels_mesh": CHANNELS_STL if CHANNELS_STL in names else None}
         plan["status"], plan["failures"] = plan_status(case, method, plan, env)
-        warn = GRID_ERROR_WARN_SPACINGS * case.planner.sdf_spacing_mm
-        if env.field.error_mm > warn and plan["status"] == "ok":
-            plan["notes"].append(f"clearance grid error {env.field.error_mm:.2f} mm is large (over {warn:.2f} mm); "
-                                 f"channels keep that much extra clearance")
+        plan["warnings"] = plan_warnings(case, plan)
+        plan["notes"].extend(grid_notes(env))
         if target is not None:
             if dicom:
                 with timer.stage("dicom"):
@@ -281,6 +276,24 @@ def _coverage(case: Case, channels) -> tuple[dict, dict]:
     return cov, {"grid_mm": COVERAGE_GRID_MM, "points": npts}
 
 
+def grid_notes(env) -> list[str]:
+    """What the plan's notes say about the clearance grid: refined, or above its allowance on a valid mesh."""
+    g = env.grid
+    if g is None:
+        return []
+    out = []
+    if g.refined:
+        out.append(f"clearance grid refined from {g.spacings_mm[0]:.3g} to {g.spacings_mm[-1]:.3g} mm: its measured "
+                   f"error {g.errors_mm[0]:.2f} mm was above the allowance {g.allowance_mm:.2f} mm "
+                   f"({GRID_ERROR_ALLOWANCE_SPACINGS:g} x planner.sdf_spacing_mm); now {g.errors_mm[-1]:.2f} mm")
+    if not g.within and not g.problems:
+        out.append(f"clearance grid error {g.errors_mm[-1]:.2f} mm is above its allowance {g.allowance_mm:.2f} mm "
+                   f"even at {g.spacings_mm[-1]:.3g} mm spacing (the finest within {g.budget_nodes:,} nodes); the "
+                   "implant mesh is closed, consistently wound and does not intersect itself, so the plan stands: "
+                   "channels keep that much extra clearance")
+    return out
+
+
 def plan_status(case: Case, method: str, plan: dict, env) -> tuple[str, list[str]]:
     """``("ok", [])`` or ``("failed", reasons)``: a plan that places no dwell position, a clearance grid whose
     error (and so the planner's margin) is unusually large, a rule violation, or a printable file that failed
@@ -289,11 +302,11 @@ def plan_status(case: Case, method: str, plan: dict, env) -> tuple[str, list[str
     if plan["stats"]["dwell_positions"] == 0:
         reasons.append("no dwell position placed: no candidate segment was reached by a channel"
                        + ("" if plan["stats"]["segments"] else " (no candidate segment was found)"))
-    limit = GRID_ERROR_MAX_SPACINGS * case.planner.sdf_spacing_mm
-    if env.field.error_mm > limit:
-        reasons.append(f"clearance grid error {env.field.error_mm:.2f} mm exceeds {limit:.2f} mm "
-                       f"({GRID_ERROR_MAX_SPACINGS:g} x planner.sdf_spacing_mm): the implant mesh is likely broken "
-                       f"(inside/outside ambiguous); the planner's margin {env.margin_mm:.2f} mm would be meaningless")
+    grid = env.grid
+    if grid is not None and not grid.within and grid.problems:
+        reasons.append(f"clearance grid error {grid.errors_mm[-1]:.2f} mm above its allowance "
+                       f"{grid.allowance_mm:.2f} mm even at {grid.spacings_mm[-1]:.3g} mm spacing (the finest within "
+                       f"{grid.budget_nodes:,} nodes): the implant mesh is ambiguous: " + "; ".join(grid.problems))
     if method in PRINTED and plan["verification"]["passed"] is False:
         reasons.append(f"{len(plan['verification']['violations'])} rule violation(s) in the channels")
     pr = plan.get("printable")

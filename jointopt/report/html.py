@@ -58,6 +58,8 @@ table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding
 th{background:#f2f2f2}td.l,th.l{text-align:left}
 .ok{background:#e5f5e0;border:2px solid #31a354;padding:.6em}
 .failed{background:#fde0dd;border:3px solid #c51b1b;padding:.8em;font-size:1.15em}
+.warned{background:#fff3cd;border:3px solid #d08c00;padding:.8em;font-size:1.1em}
+li.warn{color:#7a4f00}
 .pass{color:#1a7f1a;font-weight:bold}.fail{color:#c51b1b;font-weight:bold}.na{color:#777}
 img{max-width:100%;height:auto}figure{margin:.5em 0}figcaption{font-size:.9em;color:#444}
 .dwells td{font-family:monospace}
@@ -417,6 +419,12 @@ def _status_section(plan: dict) -> str:
                         for i, f in enumerate(plan.get("failures", [])))
         return (f'<div class="failed" id="status"><strong>PLAN FAILED — do not use it.</strong> status '
                 f'<span data-key="/status">{_esc(st)}</span><ul>{items}</ul></div>')
+    warnings = plan.get("warnings") or []
+    if warnings:
+        items = "".join(f'<li>{_esc(w["message"])}</li>' for w in warnings)
+        return (f'<div class="warned" id="status">status <span data-key="/status">{_esc(st)}</span>: every check '
+                f'passed, but <strong>{len(warnings)} warning(s)</strong>: check before printing (what could help is under '
+                f'Warnings and notes)<ul>{items}</ul></div>')
     return f'<div class="ok" id="status">status <span data-key="/status">{_esc(st)}</span>: every check passed.</div>'
 
 
@@ -554,6 +562,11 @@ def _verification_section(plan: dict) -> str:
 def _warnings_section(plan: dict) -> str:
     items = [f'<li class="fail" data-key="{_esc(pointer("failures", i))}">{_esc(f)}</li>'
              for i, f in enumerate(plan.get("failures") or [])]
+    items += [f'<li class="warn"><strong data-key="{_esc(pointer("warnings", i, "message"))}">{_esc(w["message"])}'
+              f'</strong>; could help: ' + "; ".join(
+                  f'<span data-key="{_esc(pointer("warnings", i, "help", k))}">{_esc(h)}</span>'
+                  for k, h in enumerate(w.get("help") or [])) + '</li>'
+              for i, w in enumerate(plan.get("warnings") or [])]
     items += [f'<li>segment {_val(u["segment"], ("unreached", i, "segment"), 0, tag="span")} not reached: '
               f'{_val(u["reason"], ("unreached", i, "reason"), tag="span")}</li>'
               for i, u in enumerate(plan.get("unreached") or [])]

@@ -6,6 +6,13 @@ def summary_markdown(plan: dict) -> str:
     lines = [f"# {plan['case']['name']} — method `{plan['method']}`", ""]
     if plan.get("status") == "failed":
         lines += ["**PLAN FAILED** (do not use it):", ""] + [f"- {r}" for r in plan.get("failures", [])] + [""]
+    warnings = plan.get("warnings") or []
+    if warnings:
+        lines += ["**Warnings** (every rule holds, but check before printing):", ""]
+        for w in warnings:
+            lines.append(f"- {w['message']}")
+            lines += [f"  - could help: {h}" for h in w.get("help") or []]
+        lines.append("")
     st = plan["stats"]
     lines += [f"- segments: {st['segments']}, reached: {st['reached']}, dwell positions: {st['dwell_positions']}",
               f"- total wall time: {sum(plan['timings_s'].values()):.2f} s", ""]

@@ -1,0 +1,116 @@
+"""Plans that say when they are useless: warnings on a plan whose rules all hold but whose dose is far from what
+was asked, each with what could help.
+
+A warning does not fail the plan (its status stays ``ok``: every rule holds, the files are printable); it is in
+plan.json (``warnings``), summary.md, report.html and on the command line, so that nobody prints such an implant
+by mistake. Two kinds:
+
+* ``target_underdosed``: a target's D90 below ``UNDERDOSE_D90_FRACTION`` of its prescription;
+* ``oar_limit_binds``: an OAR's D2cc at its limit (within ``BINDING_LIMIT_FRACTION``) while a target's V100 is
+  below ``BINDING_V100_PERCENT``: the limit, not the layout, caps the coverage.
+
+What could help follows from where the target lies: beyond the implant's wall (farther than
+``NEEDLE_GAP_MM``: channels inside the implant reach it only through the tissue's dose fall-off) needles; beyond
+the implant's distal end along the cavity axis (the cervix and uterus) a tandem; on the wall, more channels (the
+optimized method, a larger entry zone, a smaller bend radius).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+#: a target whose D90 is below this share of its prescription is under-dosed
+UNDERDOSE_D90_FRACTION = 0.8
+#: an OAR whose D2cc is within this share of its limit binds ...
+BINDING_LIMIT_FRACTION = 0.99
+#: ... and is reported when a target's V100 is below this (%)
+BINDING_V100_PERCENT = 90.0
+#: a target farther than this from the implant's surface lies beyond the wall (mm)
+NEEDLE_GAP_MM = 5.0
+#: a target whose centroid lies beyond the implant's distal end (along the cavity axis, less this) is in the
+#: direction of a tandem (mm)
+TANDEM_BEYOND_MM = 0.0
+
+
+def _gap_mm(target, implant) -> float:
+    """Distance (mm) from the implant's surface to the target's nearest vertex outside it (0 when they touch)."""
+    import igl
+
+    v = np.asarray(target.mesh.vertices_mm, dtype=np.float64)
+    d, *_ = igl.signed_distance(v, np.asarray(implant.vertices_mm, dtype=np.float64),
+                                np.asarray(implant.faces, dtype=np.int64))
+    return float(max(0.0, np.min(d)))
+
+
+def _beyond_distal_end(target, case) -> bool:
+    e = case.entry
+    depth_implant = float(((np.asarray(case.implant.vertices_mm) - e.center_mm) @ e.inward).max())
+    c = np.asarray(target.mesh.vertices_mm).mean(axis=0)
+    return float((c - e.center_mm) @ e.inward) > depth_implant + TANDEM_BEYOND_MM
+
+
+def _help_for(target, case, method: str, kinds: set[str], unreached: int) -> list[str]:
+    out: list[str] = []
+    gap = _gap_mm(target, case.implant)
+    if gap > NEEDLE_GAP_MM:
+        where = f"it lies {gap:.0f} mm beyond the implant's wall"
+        if case.spec.interstitial is None:
+            out.append(f"needles: {where}; add an interstitial block and plan with --method optimized")
+        elif method != "optimized":
+            out.append(f"needles: {where}; only --method optimized places needles (the case has an interstitial "
+                       "block)")
+        else:
+            out.append(f"more or deeper needles: {where} (interstitial.max_needles, max_depth_mm, oar_margin_mm)")
+    if _beyond_distal_end(target, case):
+        if case.spec.tandem is None:
+            out.append("a tandem: it lies beyond the implant's distal end along the cavity axis; add a tandem block")
+        elif "tandem" not in kinds:
+            out.append("the tandem was not placed (see the notes); check tandem.os_mm and direction")
+    if gap <= NEEDLE_GAP_MM:
+        if method in ("rrt", "linear", "ring"):
+            out.append("more channels: --method optimized adds channels where the dose gains")
+        if unreached:
+            out.append(f"{unreached} candidate segment(s) were not reached: a larger entry zone (entry.radius_mm) or a "
+                       "smaller channel.min_bend_radius_mm lets more channels in")
+    if not out:
+        out.append("a larger entry zone (entry.radius_mm), needles or a tandem")
+    return out
+
+
+def plan_warnings(case, plan: dict) -> list[dict]:
+    """The warnings of a finished plan (``plan["dose"]`` with its metrics; none without dose): a list of
+    ``{"code", "structure", "message", "help": [...]}``."""
+    dose = plan.get("dose") or {}
+    targets = dose.get("targets") or {}
+    oars = dose.get("oars") or {}
+    if not targets:
+        return []
+    method = plan.get("method", "")
+    kinds = {c.get("kind", "implant") for c in plan.get("channels") or []}
+    unreached = len(plan.get("unreached") or [])
+    by_name = {t.name: t for t in case.targets}
+    out: list[dict] = []
+    for name, t in targets.items():
+        d90, rx = t.get("D90"), t.get("prescription_gy")
+        if d90 is None or not rx or d90 >= UNDERDOSE_D90_FRACTION * rx:
+            continue
+        msg = (f"{name}: D90 {d90:.2f} Gy is below {100 * UNDERDOSE_D90_FRACTION:.0f} % of its prescription "
+               f"({rx:g} Gy), V100 {t.get('V100', 0.0):.1f} %: the plan is far from covering it")
+        help_ = _help_for(by_name[name], case, method, kinds, unreached) if name in by_name else []
+        out.append({"code": "target_underdosed", "structure": name, "message": msg, "help": help_})
+    low = [(n, t["V100"]) for n, t in targets.items() if t.get("V100") is not None and t["V100"] < BINDING_V100_PERCENT]
+    for name, o in oars.items():
+        d2, lim = o.get("D2cc"), o.get("d2cc_limit_gy")
+        if d2 is None or not lim or d2 < BINDING_LIMIT_FRACTION * lim or not low:
+            continue
+        worst = min(low, key=lambda x: x[1])
+        msg = (f"{name}: D2cc {d2:.2f} Gy is at its {lim:g} Gy limit while {worst[0]} V100 is {worst[1]:.1f} %: the "
+               "limit, not the layout, caps the coverage")
+        out.append({"code": "oar_limit_binds", "structure": name, "message": msg,
+                    "help": [f"needles or a tandem that put the dose farther from {name}",
+                             f"or accept the coverage at this {name} limit"]})
+    return out
+
+
+def warning_lines(plan: dict) -> list[str]:
+    """Each warning as one line: the message and what could help."""
+    return [f"{w['message']}; could help: " + "; ".join(w.get("help") or []) for w in plan.get("warnings") or []]
