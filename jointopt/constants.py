@@ -65,9 +65,14 @@ MESH_COLLAPSE_MAX_EDGE_MM = 0.02
 MESH_CLEAN_VOLUME_REL = 1e-3
 
 #: default limits for a structure overlapping the implant (contours block of the case file): deeper or larger
-#: overlaps are refused, thinner ones are clipped to the implant's outside
+#: overlaps are refused, thinner ones are clipped to the implant's outside. The depth tells a wall-sharing shell
+#: (a segmentation draws a tumour on the vaginal wall over the mould's boundary, by up to about a voxel) from a
+#: structure inside the implant; the share only refuses a structure mostly inside it (a mislabelled ROI): a thin
+#: lesion sharing the wall loses a large share of its volume to a thin shell (measured on the anatomy corpus,
+#: meshes by marching cubes: up to 5.2 % at 0.48 mm deep; a 1 cm^3 lens 3 mm thick clipped by 0.5 mm: ~17 %),
+#: which the earlier 5 % refused
 MAX_OVERLAP_DEPTH_MM = 1.5
-MAX_OVERLAP_PERCENT = 5.0
+MAX_OVERLAP_PERCENT = 25.0
 #: pieces a clip leaves that are smaller than this are dropped (mm^3; zero-volume slivers of the boolean)
 CLIP_MIN_PIECE_MM3 = 1e-2
 

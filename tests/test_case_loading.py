@@ -107,7 +107,7 @@ def test_large_share_overlap_refused(tmp_path):
     with pytest.raises(CaseError) as err:
         load_case(_box_case(tmp_path, _slab_tumor()))
     msg = str(err.value)
-    assert "targets.0.mesh" in msg and "40 % of its volume" in msg and "5 % of the structure" in msg
+    assert "targets.0.mesh" in msg and "40 % of its volume" in msg and "25 % of the structure" in msg
 
 
 def test_contours_options_change_the_limits(tmp_path):

@@ -35,9 +35,6 @@ from .rtstruct_read import CLOSED_PLANAR, Roi, StructureSet, read_structure_set
 TRIM_MAX_PERCENT = 5.0
 #: an imported mesh must reproduce its contour stack within this
 VOLUME_TOLERANCE_PERCENT = 3.0
-#: the share of a tissue structure reconstructed from contours that may overlap the implant (clipped); see
-#: :func:`import_overlap_allowance`
-IMPORT_OVERLAP_PERCENT = 25.0
 
 
 @dataclass(frozen=True)
@@ -161,15 +158,15 @@ def import_overlap_allowance(stacks: Sequence[StackMesh | None]):
     """How much a tissue structure may overlap the implant when both were reconstructed from contours: a surface
     rebuilt from planes ``s`` mm apart lies within about ``s`` of where its contours put it between the planes, so
     two structures drawn on one boundary (a tumour on the vaginal wall, sharing the mould's contour) can overlap
-    by up to about the plane spacing after reconstruction, and a thin wall-sharing lesion by a large share of its
-    volume. The loader's defaults are meant for meshes taken at face value; the import allows the larger of its depth and the largest plane spacing of the stacks, and IMPORT_OVERLAP_PERCENT
-    of the structure (still refusing a structure mostly inside the implant: a mislabelled ROI)."""
+    by up to about the plane spacing after reconstruction. The import allows the larger of the loader's depth and
+    the largest plane spacing of the stacks, and the loader's share (which still refuses a structure mostly inside
+    the implant: a mislabelled ROI)."""
     from ..case import ContoursSpec
 
     spacing = max([float(s.thickness_max_mm) for s in stacks if s is not None] or [0.0])
     spec = ContoursSpec()
     return ContoursSpec(max_overlap_depth_mm=max(spec.max_overlap_depth_mm, spacing),
-                        max_overlap_percent=max(spec.max_overlap_percent, IMPORT_OVERLAP_PERCENT))
+                        max_overlap_percent=spec.max_overlap_percent)
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -25,12 +25,14 @@ import manifold3d
 import numpy as np
 import trimesh
 
-from ..constants import GUIDE_EXIT_OVERSHOOT_MM, LUMEN_BASE_OVERSHOOT_MM
+from ..constants import BASE_PLANE_TOLERANCE_MM, GUIDE_EXIT_OVERSHOOT_MM, LUMEN_BASE_OVERSHOOT_MM
 from ..geometry import densify_polyline, frozen, perpendicular, points_to_polyline_distance, rotation_between
 from ..geometry.meshes import lumen_manifold, to_manifold
 
-#: edges and slivers thinner than this are collapsed before float32 snapping (mm; 1 um)
+#: edges and slivers thinner than this are collapsed before float32 snapping (mm; 1 um); when the snapped mesh is
+#: still not a closed 2-manifold, once more at PRINT_WELD_RETRY_MM (10 um, still far below a printer's 0.1 mm)
 PRINT_WELD_TOLERANCE_MM = 1e-3
+PRINT_WELD_RETRY_MM = 1e-2
 #: a shell with less volume than this is a boolean leftover (two back-to-back faces), not a body (mm^3)
 MIN_SHELL_VOLUME_MM3 = 1e-3
 #: the written implant's volume may differ from the exact boolean's by this share (float32 rounding is ~1e-7)
@@ -38,6 +40,8 @@ VOLUME_REL_TOL = 1e-4
 #: connector dimples on the entry face: radius (mm; a hemisphere this deep) and the gap between two dimples
 MARK_DIMPLE_RADIUS_MM = 0.6
 MARK_GAP_MM = 0.5
+#: the dimple sphere's turn (deg about x, y, z) before it is placed: generic, so no ring of it is parallel to the base
+DIMPLE_TURN_DEG = (17.3, 31.1, 7.7)
 #: files of the printable implant, in the order they are written
 IMPLANT_STL, IMPLANT_3MF, CHANNELS_STL = "implant.stl", "implant.3mf", "channels.stl"
 
@@ -59,15 +63,29 @@ class Printable:
 def print_mesh(m: manifold3d.Manifold) -> tuple[trimesh.Trimesh, bool]:
     """A float32-exact closed mesh of ``m`` (see the module docstring); returns ``(mesh, closed)``.
 
-    ``closed`` is False when the float32 mesh is not an oriented 2-manifold; the mesh returned is then the best
-    attempt and the file check reports the problem."""
-    m = m.simplify(PRINT_WELD_TOLERANCE_MM)
+    ``closed`` is False when the float32 mesh is not an oriented 2-manifold even after the second try (edges
+    and slivers up to ``PRINT_WELD_RETRY_MM`` collapsed); the mesh returned is then the best attempt and the file
+    check reports the problem."""
+    for tolerance in (PRINT_WELD_TOLERANCE_MM, PRINT_WELD_RETRY_MM):
+        mesh, closed = _print_mesh(m, tolerance)
+        if closed:
+            break
+    return mesh, closed
+
+
+def _print_mesh(m: manifold3d.Manifold, tolerance_mm: float) -> tuple[trimesh.Trimesh, bool]:
+    m = m.simplify(tolerance_mm)
     mesh = m.to_mesh64()
     v = np.asarray(mesh.vert_properties)[:, :3].astype(np.float32)
     uniq, inv = np.unique(v, axis=0, return_inverse=True)
     tv = inv.reshape(-1)[np.asarray(mesh.tri_verts)]
     keep = (tv[:, 0] != tv[:, 1]) & (tv[:, 1] != tv[:, 2]) & (tv[:, 0] != tv[:, 2])
-    snapped = manifold3d.Manifold(manifold3d.Mesh(vert_properties=uniq, tri_verts=tv[keep].astype(np.uint32)))
+    tv = tv[keep]
+    # faces on the same three vertices: a zero-volume sheet the snap folded (two back-to-back triangles), or a
+    # face doubled; every copy goes, which leaves the surface around them closed
+    _, which, count = np.unique(np.sort(tv, axis=1), axis=0, return_inverse=True, return_counts=True)
+    tv = tv[count[which.reshape(-1)] == 1]
+    snapped = manifold3d.Manifold(manifold3d.Mesh(vert_properties=uniq, tri_verts=tv.astype(np.uint32)))
     closed = snapped.status() == manifold3d.Error.NoError
     if closed:
         shells = [s for s in snapped.decompose() if abs(s.volume()) >= MIN_SHELL_VOLUME_MM3]
@@ -78,7 +96,7 @@ def print_mesh(m: manifold3d.Manifold) -> tuple[trimesh.Trimesh, bool]:
         faces = np.asarray(out.tri_verts, dtype=np.int64)
         closed = bool(np.all(verts == verts.astype(np.float32)))
     else:
-        verts, faces = uniq.astype(np.float64), tv[keep].astype(np.int64)
+        verts, faces = uniq.astype(np.float64), tv.astype(np.int64)
     return trimesh.Trimesh(verts, faces, process=False), closed
 
 
@@ -113,7 +131,7 @@ def connector_order(entry, entry_points_mm: np.ndarray) -> list[int]:
 
 def connector_marks(implant: trimesh.Trimesh, entry, axes_mm: list[np.ndarray], diameter_mm: float,
                     wall_mm: float) -> ConnectorMarks:
-    """Where to engrave the connector dimples (radius ``MARK_DIMPLE_RADIUS_MM``, centred on the base plane):
+    """Where to engrave the connector dimples (radius ``MARK_DIMPLE_RADIUS_MM``, centred on the base's surface):
     beside the first connector's hole one dimple, beside the second's two; each dimple keeps ``wall_mm`` of
     material from every lumen and sits wholly inside the flat base face. Directions around the hole are tried
     from "away from the entry centre" outwards; where none fits the marks are left out and ``reason`` says so."""
@@ -130,6 +148,18 @@ def connector_marks(implant: trimesh.Trimesh, entry, axes_mm: list[np.ndarray], 
     ring = np.array([[np.cos(t), np.sin(t)] for t in np.linspace(0, 2 * np.pi, 12, endpoint=False)])
     e1 = perpendicular(inward)
     e2 = np.cross(inward, e1)
+
+    def on_surface(q: np.ndarray) -> np.ndarray | None:
+        """Where the base's surface crosses the entry normal through ``q``: the dimple's centre. A base from a
+        segmentation lies a little off the entry plane (up to BASE_PLANE_TOLERANCE_MM); a sphere centred on the
+        plane would then dent it less, or not reach it and leave a void inside (a second body)."""
+        lo = q - (BASE_PLANE_TOLERANCE_MM + 1.0) * inward
+        locs, _, _ = implant.ray.intersects_location(lo[None], inward[None])
+        if not len(locs):
+            return None
+        h = (locs - q) @ inward
+        h = h[np.abs(h) <= BASE_PLANE_TOLERANCE_MM + 1e-9]
+        return None if not len(h) else q + float(h[np.argmin(np.abs(h))]) * inward
 
     def fits(q: np.ndarray, placed: list[np.ndarray]) -> bool:
         for d in dense:
@@ -158,8 +188,8 @@ def connector_marks(implant: trimesh.Trimesh, entry, axes_mm: list[np.ndarray], 
             d = np.cos(t) * away + np.sin(t) * side
             dist = r_lumen + wall_mm + rm + 1e-3  # (1 um above the bound: float round-off)
             first = p0 + dist * d
-            group = [first + j * (2 * rm + MARK_GAP_MM) * d for j in range(count)]
-            if all(fits(q, placed + group[:j]) for j, q in enumerate(group)):
+            group = [on_surface(first + j * (2 * rm + MARK_GAP_MM) * d) for j in range(count)]
+            if all(q is not None for q in group) and all(fits(q, placed + group[:j]) for j, q in enumerate(group)):
                 found = group
                 break
         if found is None:
@@ -195,7 +225,9 @@ def build_printable(implant: trimesh.Trimesh, axes_mm: list[np.ndarray], diamete
     cutters = list(lumens)
     if entry is not None and wall_mm is not None:
         marks = connector_marks(implant, entry, axes_mm, diameter_mm, wall_mm)
-        sph = manifold3d.Manifold.sphere(MARK_DIMPLE_RADIUS_MM, 16)
+        # (turned so that none of its vertex rings lies parallel to the base: a flat base through a ring of the
+        # sphere's vertices is the near-coplanar contact that leaves slivers)
+        sph = manifold3d.Manifold.sphere(MARK_DIMPLE_RADIUS_MM, 16).rotate(DIMPLE_TURN_DEG)
         cutters += [sph.translate(tuple(q)) for q in marks.dimples_mm]
     carved = manifold3d.Manifold.batch_boolean([body, *cutters], manifold3d.OpType.Subtract) if cutters else body
     mesh, closed = print_mesh(carved)

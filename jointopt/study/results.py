@@ -67,6 +67,7 @@ def record_row(rec: dict, study) -> dict:
     row["D2cc_max_limit"] = max(d2cc) if d2cc else None
     for key in ("channels", "needles", "unreached", "total_length_mm", "total_dwell_time_s"):
         row[key] = m.get(key)
+    row["warnings"] = len(m.get("warnings") or [])
     t = rec.get("timings_s") or {}
     for key in ("task", "load", "solve", "verify"):
         row[f"{TIMING_PREFIX}{key}_s"] = t.get(key)
@@ -74,7 +75,7 @@ def record_row(rec: dict, study) -> dict:
 
 
 _FIXED_STR = ("case", "case_file", "method", "hash", "status", "error")
-_FIXED_INT = ("seed", "channels", "needles", "unreached")
+_FIXED_INT = ("seed", "channels", "needles", "unreached", "warnings")
 
 
 def _column_type(name: str, values: list, grid_keys: Sequence[str]):

@@ -59,6 +59,7 @@ def _metrics(plan: dict) -> dict:
         "total_length_mm": float(sum(float(c.get("length_mm") or 0.0) for c in channels)),
         "total_dwell_time_s": dose.get("total_dwell_time_s"),
         "unreached": len(plan.get("unreached") or []),
+        "warnings": [w.get("message", "") for w in plan.get("warnings") or []],
     }
 
 
