@@ -78,7 +78,8 @@ def _help_for(target, case, method: str, kinds: set[str], unreached: int) -> lis
 
 def plan_warnings(case, plan: dict) -> list[dict]:
     """The warnings of a finished plan (``plan["dose"]`` with its metrics; none without dose): a list of
-    ``{"code", "structure", "message", "help": [...]}``."""
+    ``{"code", "structure", "message", "help": [...]}``. ``case`` (None: no geometry) tells where a target lies,
+    hence what could help."""
     dose = plan.get("dose") or {}
     targets = dose.get("targets") or {}
     oars = dose.get("oars") or {}
@@ -87,7 +88,7 @@ def plan_warnings(case, plan: dict) -> list[dict]:
     method = plan.get("method", "")
     kinds = {c.get("kind", "implant") for c in plan.get("channels") or []}
     unreached = len(plan.get("unreached") or [])
-    by_name = {t.name: t for t in case.targets}
+    by_name = {t.name: t for t in case.targets} if case is not None else {}
     out: list[dict] = []
     for name, t in targets.items():
         d90, rx = t.get("D90"), t.get("prescription_gy")

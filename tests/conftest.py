@@ -192,13 +192,20 @@ def pytest_collection_modifyitems(config, items):
     are ordered longest first (``SLOW_MODULES_S``), each keeping its tests' order."""
     groups = []
     for item in items:
-        group = "gyn1_compare" if "gyn1_compare" in getattr(item, "fixturenames", ()) else item.module.__name__
+        if item.get_closest_marker("own_group") is not None:  # a long test that shares no module fixture
+            group = item.nodeid
+        elif "gyn1_compare" in getattr(item, "fixturenames", ()):
+            group = "gyn1_compare"
+        else:
+            group = item.module.__name__
         item.add_marker(pytest.mark.xdist_group(group))
         groups.append(group)
     weight: dict[str, float] = {}
     for item, group in zip(items, groups):
         mod = item.module.__name__.rsplit(".", 1)[-1]
-        weight[group] = max(weight.get(group, 0.0), float(SLOW_MODULES_S.get(mod, 0.0)))
+        marker = item.get_closest_marker("own_group")
+        w = marker.kwargs.get("seconds", 0.0) if marker is not None else SLOW_MODULES_S.get(mod, 0.0)
+        weight[group] = max(weight.get(group, 0.0), float(w))
     order = sorted(range(len(items)), key=lambda k: (-weight[groups[k]], k))
     items[:] = [items[k] for k in order]
 
