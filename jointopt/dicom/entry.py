@@ -58,7 +58,8 @@ BASE_FIT_MIN_AREA = 0.25
 TRIM_CLEARANCE = 0.2
 
 
-def _unit(v, what: str) -> np.ndarray:
+def unit_vector(v, what: str) -> np.ndarray:
+    """``v`` as a unit 3-vector; CaseError (one line naming ``what``) for a zero vector."""
     v = np.asarray(v, dtype=float).reshape(3)
     n = float(np.linalg.norm(v))
     if not n > 0:
@@ -337,7 +338,7 @@ def choose_entry(implant: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], *
     given = center is not None
     smooth = bool(smooth and stack_normal is not None)
     if given:
-        b = _unit(normal, "--entry-normal")
+        b = unit_vector(normal, "--entry-normal")
         how = "given"
     else:
         vol = np.array([t.volume for t in targets])

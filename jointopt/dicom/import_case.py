@@ -28,7 +28,7 @@ from ..records import MeshData, Structure
 from ..status import CaseError
 from .common import PATIENT_ATTRIBUTES, STUDY_ATTRIBUTES, sanitize
 from .contour_mesh import METHODS, StackMesh, contours_to_mesh
-from .entry import choose_entry
+from .entry import choose_entry, unit_vector
 from .rtstruct_read import CLOSED_PLANAR, Roi, StructureSet, read_structure_set
 
 #: the implant after trimming must keep its contour-stack volume within this
@@ -94,14 +94,6 @@ def safe_name(name: str, taken: set[str], fallback: str) -> str:
     return out
 
 
-def _unit(v, what: str) -> np.ndarray:
-    v = np.asarray(v, dtype=float).reshape(3)
-    n = float(np.linalg.norm(v))
-    if not n > 0:
-        raise CaseError(f"{what}: expected a non-zero vector, got {v.tolist()}")
-    return v / n
-
-
 # ---------------------------------------------------------------------------------------------------------------
 # CT series (optional)
 # ---------------------------------------------------------------------------------------------------------------
@@ -142,7 +134,7 @@ def read_ct_series(ct_dir: Path, ss: StructureSet) -> CtSeries:
     if len(frames) != 1:
         raise CaseError(f"--ct: FrameOfReferenceUID: series {uid} has {len(frames)} frames of reference")
     iop = np.asarray([float(x) for x in images[0].ImageOrientationPatient], dtype=float)
-    normal = _unit(np.cross(iop[:3], iop[3:]), "--ct: ImageOrientationPatient")
+    normal = unit_vector(np.cross(iop[:3], iop[3:]), "--ct: ImageOrientationPatient")
     thickness = None
     pos = [np.asarray([float(x) for x in d.ImagePositionPatient]) @ normal for d in images
            if "ImagePositionPatient" in d]
@@ -253,7 +245,7 @@ def import_structure_set(rs_path: Path, out_dir: Path, *, targets: Sequence[tupl
     reference date, the dose optimizer); validated with the written case.
     ``surface``: how contours become meshes, ``"smooth"`` (shape-based interpolation, the default) or
     ``"slabs"`` (the slab stack), see :func:`.contour_mesh.contours_to_mesh`."""
-    from ..case import ContoursSpec, load_case
+    from ..case import load_case
 
     if surface not in METHODS:
         raise CaseError(f"surface: expected one of {', '.join(METHODS)}, got {surface!r}")
