@@ -105,6 +105,38 @@ def _q(values, fmt="{:.1f}") -> str:
     return f"{fmt.format(statistics.median(v))} ({fmt.format(min(v))}-{fmt.format(max(v))})"
 
 
+def entry_accuracy(corpus: list[dict]) -> str:
+    """How the imported anatomies' default entry zones compare with the true base (the generator's): the angle
+    between the normals, the centre's offset in the base plane, the disc radius against the base's smaller
+    semi-axis."""
+    import numpy as np
+
+    angles, offsets, radii, margins = [], [], [], []
+    for c in corpus:
+        if c["mesh"] != "rtstruct" or c["status"] != "ok":
+            continue
+        case = Path(c["case"])
+        info = json.loads((case.parent / "anatomy.json").read_text())
+        doc = yaml.safe_load(case.read_text())
+        rot = np.asarray(info["transform"]["rotation"])
+        t = np.asarray(info["transform"]["translation_mm"])
+        n_true = rot @ np.array([0.0, 0.0, -1.0])
+        n = np.asarray(doc["entry"]["normal"])
+        angles.append(float(np.degrees(np.arccos(np.clip(n @ n_true, -1.0, 1.0)))))
+        off = np.asarray(doc["entry"]["center_mm"]) - t
+        offsets.append(float(np.linalg.norm(off - (off @ n_true) * n_true)))
+        r = float(doc["entry"]["radius_mm"])
+        radii.append(r)
+        margins.append(min(12.0, min(info["canal"]["base_semi_mm"]) - 1.0) - r)
+    if not angles:
+        return ""
+    return (f"Default entry of the {len(angles)} imported anatomies against the true base: normal within "
+            f"{max(angles):.2f} deg (median {statistics.median(angles):.2f}); centre {statistics.median(offsets):.1f} "
+            f"mm from the base's centre (at most {max(offsets):.1f}); radius {min(radii):.1f}-{max(radii):.1f} mm, "
+            f"at most {max(margins):.1f} mm (median {statistics.median(margins):.1f}) below the disc the exact base "
+            "holds (its smaller semi-axis less 1 mm, at most 12): the reconstruction rounds the rim.")
+
+
 def summary(rows: list[dict], corpus: list[dict], command: str) -> str:
     out = [f"Command: `{command}`", ""]
     gen_err = [c for c in corpus if c["status"] != "ok"]
@@ -211,7 +243,8 @@ def main(argv=None) -> int:
                         r["unreached_reasons"], r["warnings"], r["channels"], r["needles"],
                         json.dumps(r["V100"]), json.dumps({k: round(v, 3) for k, v in r["D90_rx"].items()}),
                         json.dumps({k: round(v, 3) for k, v in r["D2cc_limit"].items()}), r["seconds"]])
-    text = summary(rows, corpus, command) + f"\n\nWall time {time.perf_counter() - t0:.0f} s (generation {gen_s:.0f} s).\n"
+    text = (summary(rows, corpus, command) + "\n\n" + entry_accuracy(corpus)
+            + f"\n\nWall time {time.perf_counter() - t0:.0f} s (generation {gen_s:.0f} s).\n")
     (work / "anatomies.md").write_text(text)
     print(text)
     return 0 if all(r["status"] == "ok" for r in rows) else 3

@@ -288,11 +288,12 @@ def test_no_warning_on_a_plan_that_covers_its_targets():
     assert w["code"] == "oar_limit_binds" and w["structure"] == "rectum"
 
 
-@pytest.mark.parametrize("seed", [0, 2, 3])
+@pytest.mark.parametrize("seed", [0, 2, 3, 15])
 def test_import_dicom_finds_the_base_and_its_largest_disc(tmp_path, seed):
-    """The default entry of an imported structure set is the implant's base (was, on these seeds: a side wall
+    """The default entry of an imported structure set is the implant's base (was, on seeds 0, 2, 3: a side wall
     72-159 deg from it, discs of 1-4 mm, no channel; with axial planes oblique to the anatomy the stack's flat
-    end caps over curved walls also looked like bases)."""
+    end caps over curved walls also looked like bases; on seed 15 the dome's end cap won, 155 deg from the base,
+    while the base's own hull side, tilted 3 deg by its uneven rim, was split in two)."""
     import yaml
 
     a = draw_anatomy(seed)

@@ -31,13 +31,17 @@ from ..status import CaseError
 #: the default entry disc's radius: the largest that fits in the face, less this margin, at most ENTRY_MAX_RADIUS_MM
 ENTRY_MARGIN_MM = 1.0
 ENTRY_MAX_RADIUS_MM = 12.0
-#: faces of the implant's hull whose normals lie within this angle (and planes within HULL_SIDE_OFFSET_MM) form
-#: one flat side
+#: faces whose normals lie within this angle of a given normal face the same way (the flat face, the base fit)
 FACET_ANGLE_DEG = 3.0
+#: faces of the implant's hull whose normals lie within this angle of the side's largest face (and planes within
+#: HULL_SIDE_OFFSET_MM of it) form one flat side: a reconstructed base bulges at its rim by tenths of a millimetre,
+#: unevenly, which tilts the hull faces over it by a few degrees
+HULL_SIDE_ANGLE_DEG = 6.0
 HULL_SIDE_OFFSET_MM = 0.5
 #: the surface lies on a hull side where its faces are within this of the side's plane (mm) and their normals
-#: within FACET_ANGLE_DEG of it; a staircase lies on it within its step
+#: within CONTACT_ANGLE_DEG of it; a staircase lies on it within its step
 CONTACT_TOLERANCE_MM = 1.0
+CONTACT_ANGLE_DEG = 10.0
 #: the surface this far behind a side's plane (mm) tells a cut from a flattened curve
 STEEP_BAND_MM = (2.0, 5.0)
 #: hull sides scored, the largest first (the rest are slivers of curved parts)
@@ -182,14 +186,15 @@ class BaseSide:
 
 
 def _hull_sides(hull: trimesh.Trimesh) -> list[tuple[int, np.ndarray]]:
-    """Hull faces grouped into flat sides (normals within FACET_ANGLE_DEG of the group's largest face and planes
-    within HULL_SIDE_OFFSET_MM of it), the largest sides first (at most MAX_SIDES): (largest face, members)."""
+    """Hull faces grouped into flat sides (normals within HULL_SIDE_ANGLE_DEG of the group's largest face and
+    planes within HULL_SIDE_OFFSET_MM of it), the largest sides first (at most MAX_SIDES): (largest face,
+    members)."""
     normals = np.asarray(hull.face_normals)
     areas = np.asarray(hull.area_faces)
     centres = np.asarray(hull.triangles_center)
     order = np.argsort(-areas, kind="stable")
     free = np.ones(len(areas), dtype=bool)
-    cos = np.cos(np.radians(FACET_ANGLE_DEG))
+    cos = np.cos(np.radians(HULL_SIDE_ANGLE_DEG))
     groups = []
     for i in order:
         if not free[i]:
@@ -222,7 +227,7 @@ def base_sides(mesh: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], away: 
         support = float((mesh.vertices @ n).max())
         h = support - fc @ n
         if step_mm is None:
-            near = (h < CONTACT_TOLERANCE_MM) & (fn @ n > np.cos(np.radians(FACET_ANGLE_DEG)))
+            near = (h < CONTACT_TOLERANCE_MM) & (fn @ n > np.cos(np.radians(CONTACT_ANGLE_DEG)))
         else:
             near = (h < step_mm + CONTACT_TOLERANCE_MM) & (fn @ n > 0)
         contact = min(1.0, float((fa[near] * (fn[near] @ n)).sum()) / area) if area > 0 else 0.0
