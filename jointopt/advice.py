@@ -48,7 +48,21 @@ def _beyond_distal_end(target, case) -> bool:
     return float((c - e.center_mm) @ e.inward) > depth_implant + TANDEM_BEYOND_MM
 
 
-def _help_for(target, case, method: str, kinds: set[str], unreached: int) -> list[str]:
+def _needle_help(where: str, selection: dict, kinds: set[str]) -> str:
+    """What could help when the optimized method had needles to offer: why it placed none or too few."""
+    candidates = selection.get("needle_candidates")
+    cuts = sorted({str(c) for it in selection.get("iterations") or [] for c in it.get("no_good_cuts") or []
+                   if str(c).startswith("n")})
+    if candidates == 0:
+        return (f"needles: {where}, but no needle candidate keeps every tissue rule (a larger "
+                "interstitial.max_depth_mm or max_exit_angle_deg, or a smaller oar_margin_mm, lets some)")
+    if cuts and "needle" not in kinds:
+        return (f"needles: {where}; {len(cuts)} needle(s) were priced but no channel inside the implant reached "
+                "their exits (a larger entry zone, a smaller channel.min_bend_radius_mm)")
+    return f"more or deeper needles: {where} (interstitial.max_needles, max_depth_mm, oar_margin_mm)"
+
+
+def _help_for(target, case, method: str, kinds: set[str], unreached: int, selection: dict) -> list[str]:
     out: list[str] = []
     gap = _gap_mm(target, case.implant)
     if gap > NEEDLE_GAP_MM:
@@ -59,7 +73,7 @@ def _help_for(target, case, method: str, kinds: set[str], unreached: int) -> lis
             out.append(f"needles: {where}; only --method optimized places needles (the case has an interstitial "
                        "block)")
         else:
-            out.append(f"more or deeper needles: {where} (interstitial.max_needles, max_depth_mm, oar_margin_mm)")
+            out.append(_needle_help(where, selection, kinds))
     if _beyond_distal_end(target, case):
         if case.spec.tandem is None:
             out.append("a tandem: it lies beyond the implant's distal end along the cavity axis; add a tandem block")
@@ -96,7 +110,8 @@ def plan_warnings(case, plan: dict) -> list[dict]:
             continue
         msg = (f"{name}: D90 {d90:.2f} Gy is below {100 * UNDERDOSE_D90_FRACTION:.0f} % of its prescription "
                f"({rx:g} Gy), V100 {t.get('V100', 0.0):.1f} %: the plan is far from covering it")
-        help_ = _help_for(by_name[name], case, method, kinds, unreached) if name in by_name else []
+        help_ = (_help_for(by_name[name], case, method, kinds, unreached, plan.get("selection") or {})
+                 if name in by_name else [])
         out.append({"code": "target_underdosed", "structure": name, "message": msg, "help": help_})
     low = [(n, t["V100"]) for n, t in targets.items() if t.get("V100") is not None and t["V100"] < BINDING_V100_PERCENT]
     for name, o in oars.items():
@@ -108,7 +123,7 @@ def plan_warnings(case, plan: dict) -> list[dict]:
                "limit, not the layout, caps the coverage")
         out.append({"code": "oar_limit_binds", "structure": name, "message": msg,
                     "help": [f"needles or a tandem that put the dose farther from {name}",
-                             f"or accept the coverage at this {name} limit"]})
+                             f"else this is the coverage the {name} limit allows"]})
     return out
 
 
