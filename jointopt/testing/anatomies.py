@@ -228,6 +228,24 @@ def _dome_tumour(rng, dome_top: np.ndarray, dome_axis: np.ndarray, implant: trim
     return mesh, {"gap_mm": gap, "semi_mm": semi.tolist()}
 
 
+def _touch(oar: trimesh.Trimesh, target: trimesh.Trimesh, implant: trimesh.Trimesh) -> trimesh.Trimesh | None:
+    """``oar`` moved until it overlaps ``target`` by about 0.5 mm (as contours of neighbouring organs do), along the
+    line between their nearest points or their centroids, whichever keeps it 3 mm from the implant; None when
+    neither does (or they lie more than 25 mm apart)."""
+    gap = _vertex_gap(oar, target)
+    if not 0.0 < gap <= 25.0:
+        return None
+    d_in = _signed_distance(oar.vertices, target)  # negative outside the target
+    p = oar.vertices[int(np.argmax(d_in))]
+    q, _, _ = trimesh.proximity.closest_point(target, p[None])
+    for d in (q[0] - p, target.centroid - oar.centroid):
+        d = d / np.linalg.norm(d)
+        moved = trimesh.Trimesh(oar.vertices + (gap + 0.5) * d, oar.faces, process=False)
+        if _vertex_gap(moved, implant) >= 3.0 and _vertex_gap(moved, target) < 0.0:
+            return moved
+    return None
+
+
 def _place_oar(mesh: trimesh.Trimesh, implant: trimesh.Trimesh, direction, gap_mm: float) -> trimesh.Trimesh:
     return _translate_to_gap(mesh, implant, direction, gap_mm)
 
@@ -304,13 +322,9 @@ def draw_anatomy(seed: int) -> Anatomy:
     if targets and rng.random() < 0.35:
         name = str(rng.choice(list(oars)))
         tname, tmesh = targets[int(rng.integers(len(targets)))]
-        m = oars[name]
-        d = tmesh.centroid - m.centroid
-        d = d / np.linalg.norm(d)
-        gap_t = _vertex_gap(m, tmesh)
-        moved = trimesh.Trimesh(m.vertices + (gap_t + 0.5) * d, m.faces, process=False)
-        if gap_t > 0 and _vertex_gap(moved, implant) >= 3.0:
-            oars[name] = moved
+        touching = _touch(oars[name], tmesh, implant)
+        if touching is not None:
+            oars[name] = touching
             touching = [name, tname]
     # the tandem: along the dome's axis from its pole, when there is a tumour above the dome
     tandem = None
