@@ -288,16 +288,31 @@ def test_no_warning_on_a_plan_that_covers_its_targets():
     assert w["code"] == "oar_limit_binds" and w["structure"] == "rectum"
 
 
-@pytest.mark.parametrize("seed", [0, 2, 3, 15])
-def test_import_dicom_finds_the_base_and_its_largest_disc(tmp_path, seed):
+@pytest.mark.parametrize("seed,surface", [(0, "smooth"), (2, "smooth"), (3, "smooth"), (15, "smooth"), (0, "slabs"),
+                                          (7, "slabs")])
+def test_import_dicom_finds_the_base_and_its_largest_disc(tmp_path, seed, surface):
     """The default entry of an imported structure set is the implant's base (was, on seeds 0, 2, 3: a side wall
     72-159 deg from it, discs of 1-4 mm, no channel; with axial planes oblique to the anatomy the stack's flat
     end caps over curved walls also looked like bases; on seed 15 the dome's end cap won, 155 deg from the base,
-    while the base's own hull side, tilted 3 deg by its uneven rim, was split in two)."""
+    while the base's own hull side, tilted 3 deg by its uneven rim, was split in two; with --surface slabs the
+    staircase's flat end caps looked like cuts, 90-140 deg off, until the steepness was read on the hull)."""
     import yaml
 
+    from jointopt.dicom.import_case import import_structure_set
+    from jointopt.dicom.rtstruct_read import read_structure_set
+
     a = draw_anatomy(seed)
-    doc = yaml.safe_load(anatomy(seed, tmp_path, mesh="rtstruct").read_text())
+    case_yaml = anatomy(seed, tmp_path, mesh="rtstruct")
+    if surface == "slabs":  # the same structure set imported as the slab stack
+        rs = tmp_path / f"anatomy_{seed}_rs_dicom" / "RS.dcm"
+        rois = [r.name for r in read_structure_set(rs).rois]
+        out = tmp_path / "slabs"
+        out.mkdir()
+        case_yaml = import_structure_set(
+            rs, out, targets=[(n, 7.0) for n in rois if n.startswith("GTV") or n == "HR-CTV"],
+            oars=[(n, 5.0) for n in rois if n in ("Bladder", "Rectum", "Sigmoid")], implant_roi="Mould",
+            surface="slabs").case_path
+    doc = yaml.safe_load(case_yaml.read_text())
     n = np.asarray(doc["entry"]["normal"])
     true_n = a.rotation @ a.entry_normal
     angle = np.degrees(np.arccos(np.clip(n @ true_n, -1.0, 1.0)))

@@ -179,7 +179,7 @@ class BaseSide:
     normal: np.ndarray
     disc_radius_mm: float  # the largest disc in the hull side
     contact: float  # share of the side the surface lies on
-    steep: float  # 1 - the mean cosine between the side's normal and the surface just behind it (a cut: ~1)
+    steep: float  # 1 - the mean cosine between the side's normal and the hull just behind it (a cut: ~1)
     behind: float  # share of the targets' vertices behind its plane
     away_deg: float  # angle to the direction away from the targets' centroid
     score: float
@@ -212,8 +212,9 @@ def _hull_sides(hull: trimesh.Trimesh) -> list[tuple[int, np.ndarray]]:
 def base_sides(mesh: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], away: np.ndarray, *,
                step_mm: float | None = None) -> list[BaseSide]:
     """Every candidate base side of ``mesh``, the best first (see the module docstring). ``step_mm``: a slab
-    stack's step along the side's normal (its surface lies on the side within a step, with tilted faces)."""
+    stack's thickness (its surface lies on the side within a step, with tilted faces)."""
     hull = mesh.convex_hull
+    hn, hc, ha = np.asarray(hull.face_normals), np.asarray(hull.triangles_center), np.asarray(hull.area_faces)
     fn = np.asarray(mesh.face_normals)
     fc = np.asarray(mesh.triangles_center)
     fa = np.asarray(mesh.area_faces)
@@ -233,11 +234,13 @@ def base_sides(mesh: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], away: 
         contact = min(1.0, float((fa[near] * (fn[near] @ n)).sum()) / area) if area > 0 else 0.0
         if contact < 0.05:
             continue
-        # a cut: the surface leaves the side's plane steeply (the walls at a flat base); a stack's flat end cap
-        # over a curved wall (an artefact of where the contours stop) meets it at a shallow angle
-        band = (h > STEEP_BAND_MM[0]) & (h < STEEP_BAND_MM[1])
-        wa = fa[band]
-        steep = 1.0 - float((wa * np.clip(fn[band] @ n, 0.0, 1.0)).sum() / wa.sum()) if wa.sum() > 0 else 1.0
+        # a cut: the implant leaves the side's plane steeply (the walls at a flat base); a stack's flat end cap
+        # over a curved wall (an artefact of where the contours stop) meets it at a shallow angle. Measured on
+        # the hull, which spans a slab stack's staircase as it spans a smooth surface
+        hh = support - hc @ n
+        band = (hh > STEEP_BAND_MM[0]) & (hh < STEEP_BAND_MM[1])
+        wa = ha[band]
+        steep = 1.0 - float((wa * np.clip(hn[band] @ n, 0.0, 1.0)).sum() / wa.sum()) if wa.sum() > 0 else 1.0
         # the largest disc in the hull side (a convex polygon)
         sub = trimesh.Trimesh(hull.vertices, hull.faces[g], process=False)
         _, r = _faces_disc(sub, np.arange(len(g)), n)
