@@ -288,14 +288,17 @@ def test_no_warning_on_a_plan_that_covers_its_targets():
     assert w["code"] == "oar_limit_binds" and w["structure"] == "rectum"
 
 
-@pytest.mark.parametrize("seed,surface", [(0, "smooth"), (2, "smooth"), (3, "smooth"), (15, "smooth"), (0, "slabs"),
-                                          (7, "slabs")])
+@pytest.mark.parametrize("seed,surface", [(0, "smooth"), (2, "smooth"), (3, "smooth"), (15, "smooth"), (96, "smooth"),
+                                          (0, "slabs"), (2, "slabs"), (7, "slabs")])
 def test_import_dicom_finds_the_base_and_its_largest_disc(tmp_path, seed, surface):
     """The default entry of an imported structure set is the implant's base (was, on seeds 0, 2, 3: a side wall
     72-159 deg from it, discs of 1-4 mm, no channel; with axial planes oblique to the anatomy the stack's flat
     end caps over curved walls also looked like bases; on seed 15 the dome's end cap won, 155 deg from the base,
     while the base's own hull side, tilted 3 deg by its uneven rim, was split in two; with --surface slabs the
-    staircase's flat end caps looked like cuts, 90-140 deg off, until the steepness was read on the hull)."""
+    staircase's flat end caps looked like cuts, 90-140 deg off, until the steepness was read on the hull; on seed
+    96, a base tilted 11 deg to the planes and wavy, the hull side touched the surface too little to count and the
+    dome's end cap won, 169 deg off, until the sides were judged by the implant's sections behind them, and the
+    slab stack's end caps on seeds 2 and 7 then held the same disc deeper, until the hull's rise counted too)."""
     import yaml
 
     from jointopt.dicom.import_case import import_structure_set

@@ -1,17 +1,24 @@
 """The default entry zone of an imported implant: its flat base, trimmed exactly flat, and the largest disc in it.
 
 The base is the flat side of the implant the catheters enter through (the introitus of a vaginal mould, the outer
-face of a surface mould). It is found as the side of the implant's convex hull that
+face of a surface mould). Each flat side of the implant's convex hull is judged by what trimming there would leave:
+the implant's section ``SECTION_DEPTHS_MM[0]`` behind the side's plane (past the rim bulge and ripple a surface
+reconstructed from contours has there). The base is the side whose section
 
-* the implant's surface really lies on (a hull side that bridges a concavity, such as the inside of a bent canal,
-  touches the surface only along its rim),
-* holds the largest disc (a thin strip along a straight wall is flat but holds none), and
+* holds the largest disc (a strip along a straight wall, a hull side bridging a concavity such as the inside of
+  a bent canal, hold small ones),
+* is compact, a disc rather than a strip (the section along a curved wall is long and narrow),
+* holds about the same disc ``SECTION_DEPTHS_MM[1]`` behind (a cut: the walls rise steeply from a flat base; a
+  curved wall holds a much larger one deeper),
+* has hull faces that rise steeply from its plane ``STEEP_BAND_MM`` behind it (the flat end cap a contour stack
+  puts over a curved dome where its planes stop holds the same disc deeper along the stack's vertical walls, but
+  its hull slopes away gently), and
 * faces away from the disease: no target lies beyond its plane (the source enters from outside the patient),
   and, as a weak preference, it faces away from the targets' centroid.
 
-Its score is the disc radius x the share of the side the surface lies on x how steeply the surface leaves it (a
-cut, not the flat end cap a contour stack puts over a curved wall) x the share of the targets behind its plane x
-(3 + cos(angle to the direction away from the targets)) / 4. A surface reconstructed from contours
+Its score is the disc radius x (that radius / the deeper one)^4 x the hull's rise (1 - the area-weighted mean
+cosine between its faces in the band and the side's normal) x (the disc's area / the section's) x the share of
+the targets behind its plane x (3 + cos(angle to the direction away from the targets)) / 4. A surface reconstructed from contours
 (:mod:`.surface`) is then trimmed just inside that side, which makes it exactly flat; a slab stack's staircase
 base, from contours oblique to it, is trimmed flat to the plane of its outer corners. The entry disc is the
 largest disc inside the flat face (a maximum inscribed circle, to about 0.02 mm), less ``ENTRY_MARGIN_MM``,
@@ -38,11 +45,10 @@ FACET_ANGLE_DEG = 3.0
 #: unevenly, which tilts the hull faces over it by a few degrees
 HULL_SIDE_ANGLE_DEG = 6.0
 HULL_SIDE_OFFSET_MM = 0.5
-#: the surface lies on a hull side where its faces are within this of the side's plane (mm) and their normals
-#: within CONTACT_ANGLE_DEG of it; a staircase lies on it within its step
-CONTACT_TOLERANCE_MM = 1.0
-CONTACT_ANGLE_DEG = 10.0
-#: the surface this far behind a side's plane (mm) tells a cut from a flattened curve
+#: a side is judged by the implant's sections this far behind its plane (mm): the first holds the entry disc
+#: (past a reconstructed base's rim bulge and ripple), the second tells a cut from a curved wall
+SECTION_DEPTHS_MM = (2.0, 8.0)
+#: the band behind a side (mm) whose hull faces tell how steeply the implant leaves the side's plane
 STEEP_BAND_MM = (2.0, 5.0)
 #: hull sides scored, the largest first (the rest are slivers of curved parts)
 MAX_SIDES = 40
@@ -52,6 +58,9 @@ STAIRCASE_ANGLE_DEG = 1.0
 TRIM_EXTRA_MM = 0.05
 #: a smooth implant's flat side: the faces facing the entry within this of the outermost one (mm)
 BASE_BAND_MM = 2.0
+#: ... found from the faces within this angle of the hull side's normal (deg; measured: a wavy base 11 deg oblique
+#: to the contour planes leans its hull side 5.8 deg)
+BASE_SEED_ANGLE_DEG = 10.0
 #: ... and its plane refitted to the faces within this angle (deg) and these distances (mm) of the previous
 #: fit, while they keep this fraction of the side's area
 BASE_FIT_ANGLE_DEG = 1.0
@@ -114,10 +123,22 @@ def _inside_triangles(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
 
 def largest_disc(tri2d: np.ndarray, boundary2d: np.ndarray, *, resolution_mm: float = 0.02) -> tuple[np.ndarray, float]:
     """The largest disc inside a planar region given as triangles ``(m, 3, 2)`` whose boundary is the segments
-    ``boundary2d (b, 2, 2)``: ``(centre (2,), radius)``. A grid search (about 60 x 60 nodes over the region's box),
-    then grids 10 times finer around the best node until the step is below ``resolution_mm``: the radius is
-    within about that of the exact maximum inscribed circle (which may be off the first grid's nodes)."""
-    lo, hi = tri2d.reshape(-1, 2).min(axis=0), tri2d.reshape(-1, 2).max(axis=0)
+    ``boundary2d (b, 2, 2)``: ``(centre (2,), radius)`` (:func:`max_disc`)."""
+    return max_disc(lambda p: _inside_triangles(p, tri2d), boundary2d, resolution_mm=resolution_mm)
+
+
+def max_disc(inside, boundary2d: np.ndarray, *, resolution_mm: float = 0.02,
+             area_out: list | None = None) -> tuple[np.ndarray, float]:
+    """The largest disc inside a planar region whose boundary is the segments ``boundary2d (b, 2, 2)`` and whose
+    points ``p (k, 2)`` are those with ``inside(p)``: ``(centre (2,), radius)``. A grid search (about 60 x 60 nodes
+    over the boundary's box), then grids 10 times finer around the best node until the step is below
+    ``resolution_mm``: the radius is within about that of the exact maximum inscribed circle. ``area_out``: the
+    region's area (mm^2, from the first grid) is appended to it."""
+    if len(boundary2d) == 0:
+        if area_out is not None:
+            area_out.append(0.0)
+        return np.zeros(2), 0.0
+    lo, hi = boundary2d.reshape(-1, 2).min(axis=0), boundary2d.reshape(-1, 2).max(axis=0)
     step = float(max(hi - lo)) / 60.0
     if not step > 0:
         return lo, 0.0
@@ -125,8 +146,12 @@ def largest_disc(tri2d: np.ndarray, boundary2d: np.ndarray, *, resolution_mm: fl
     xs = [np.arange(lo[i], hi[i] + step, step) for i in range(2)]
     pts = np.stack(np.meshgrid(*xs, indexing="ij"), axis=-1).reshape(-1, 2)
     best_c, best_r = lo, 0.0
+    first = True
     while True:
-        pts = pts[_inside_triangles(pts, tri2d)]
+        pts = pts[inside(pts)]
+        if first and area_out is not None:
+            area_out.append(len(pts) * step * step)
+        first = False
         if len(pts):
             r = _segment_distance(pts, a, b)
             k = int(np.argmax(r))
@@ -177,12 +202,35 @@ def _faces_disc(mesh: trimesh.Trimesh, faces: np.ndarray, n: np.ndarray, *, cap_
 class BaseSide:
     """A candidate base: a flat side of the implant's hull, and why it scored as it did."""
     normal: np.ndarray
-    disc_radius_mm: float  # the largest disc in the hull side
-    contact: float  # share of the side the surface lies on
-    steep: float  # 1 - the mean cosine between the side's normal and the hull just behind it (a cut: ~1)
+    disc_radius_mm: float  # the largest disc in the implant's section SECTION_DEPTHS_MM[0] behind the side
+    steep: float  # that disc's radius over the one SECTION_DEPTHS_MM[1] behind (a cut: ~1; a curved wall: ~0.5)
+    rise: float  # how steeply the hull leaves the side's plane STEEP_BAND_MM behind it (1 - mean cos)
+    compact: float  # the disc's area over the section's (a base: ~0.9; a strip along a wall: ~0.2)
     behind: float  # share of the targets' vertices behind its plane
     away_deg: float  # angle to the direction away from the targets' centroid
     score: float
+
+
+def section_disc(mesh: trimesh.Trimesh, normal: np.ndarray, level_mm: float, V: np.ndarray,
+                 F: np.ndarray) -> tuple[float, float]:
+    """The radius (mm) of the largest disc in the implant's section by the plane ``x . normal = level_mm`` (its
+    boundary: the plane's cut of the faces; its inside: the winding number of the closed mesh ``V, F``), and the
+    section's area (mm^2)."""
+    import igl
+
+    origin = level_mm * normal
+    segs = trimesh.intersections.mesh_plane(mesh, normal, origin)
+    if len(segs) == 0:
+        return 0.0, 0.0
+    basis = plane_basis(normal)
+
+    def inside(p2: np.ndarray) -> np.ndarray:
+        p3 = np.ascontiguousarray(p2 @ basis + origin, dtype=np.float64)
+        return np.asarray(igl.fast_winding_number(V, F, p3)) > 0.5
+
+    area: list = []
+    r = max_disc(inside, np.asarray(segs) @ basis.T, resolution_mm=0.05, area_out=area)[1]
+    return r, area[0]
 
 
 def _hull_sides(hull: trimesh.Trimesh) -> list[tuple[int, np.ndarray]]:
@@ -215,39 +263,34 @@ def base_sides(mesh: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], away: 
     stack's thickness (its surface lies on the side within a step, with tilted faces)."""
     hull = mesh.convex_hull
     hn, hc, ha = np.asarray(hull.face_normals), np.asarray(hull.triangles_center), np.asarray(hull.area_faces)
-    fn = np.asarray(mesh.face_normals)
-    fc = np.asarray(mesh.triangles_center)
-    fa = np.asarray(mesh.area_faces)
     tv = np.vstack([t.vertices for t in targets]) if targets else np.zeros((0, 3))
     out = []
-    for seed, g in _hull_sides(hull):
+    V = np.ascontiguousarray(mesh.vertices, dtype=np.float64)
+    F = np.ascontiguousarray(mesh.faces, dtype=np.int64)
+    first, second = SECTION_DEPTHS_MM
+    if step_mm is not None:  # a slab stack: below its staircase
+        first, second = first + step_mm, second + step_mm
+    for seed, _ in _hull_sides(hull):
         # the side's plane: its largest hull face's (the hull of a flat base or of a staircase's outer corners
         # triangulates that plane exactly; a mean of the side's normals would lean toward the rounded rim)
         n = np.asarray(hull.face_normals)[seed]
-        area = float(np.asarray(hull.area_faces)[g].sum())
-        support = float((mesh.vertices @ n).max())
-        h = support - fc @ n
-        if step_mm is None:
-            near = (h < CONTACT_TOLERANCE_MM) & (fn @ n > np.cos(np.radians(CONTACT_ANGLE_DEG)))
-        else:
-            near = (h < step_mm + CONTACT_TOLERANCE_MM) & (fn @ n > 0)
-        contact = min(1.0, float((fa[near] * (fn[near] @ n)).sum()) / area) if area > 0 else 0.0
-        if contact < 0.05:
+        support = float((V @ n).max())
+        # what trimming there would leave: the implant's section a little behind the side holds the entry disc,
+        # and a cut (the walls at a flat base) holds about the same disc a few millimetres deeper, where a curved
+        # wall or a stack's end cap over one (where the contours stop) holds a much larger one
+        r, area = section_disc(mesh, n, support - first, V, F)
+        if r <= 0.0 or area <= 0.0:
             continue
-        # a cut: the implant leaves the side's plane steeply (the walls at a flat base); a stack's flat end cap
-        # over a curved wall (an artefact of where the contours stop) meets it at a shallow angle. Measured on
-        # the hull, which spans a slab stack's staircase as it spans a smooth surface
+        steep = min(1.0, r / max(section_disc(mesh, n, support - second, V, F)[0], 1e-9))
+        compact = min(1.0, np.pi * r * r / area)
+        behind = float(np.mean(tv @ n <= support + 1e-6)) if len(tv) else 1.0
+        ang = float(np.degrees(np.arccos(np.clip(n @ away, -1.0, 1.0))))
         hh = support - hc @ n
         band = (hh > STEEP_BAND_MM[0]) & (hh < STEEP_BAND_MM[1])
         wa = ha[band]
-        steep = 1.0 - float((wa * np.clip(hn[band] @ n, 0.0, 1.0)).sum() / wa.sum()) if wa.sum() > 0 else 1.0
-        # the largest disc in the hull side (a convex polygon)
-        sub = trimesh.Trimesh(hull.vertices, hull.faces[g], process=False)
-        _, r = _faces_disc(sub, np.arange(len(g)), n)
-        behind = float(np.mean(tv @ n <= support + 1e-6)) if len(tv) else 1.0
-        ang = float(np.degrees(np.arccos(np.clip(n @ away, -1.0, 1.0))))
-        score = r * contact * steep * behind * (3.0 + np.cos(np.radians(ang))) / 4.0
-        out.append(BaseSide(n, r, contact, steep, behind, ang, float(score)))
+        rise = 1.0 - float((wa * np.clip(hn[band] @ n, 0.0, 1.0)).sum() / wa.sum()) if wa.sum() > 0 else 1.0
+        score = r * steep ** 4 * rise * compact * behind * (3.0 + np.cos(np.radians(ang))) / 4.0
+        out.append(BaseSide(n, r, steep, rise, compact, behind, ang, float(score)))
     out.sort(key=lambda s: -s.score)
     return out
 
@@ -260,14 +303,26 @@ def _base_plane(mesh: trimesh.Trimesh, b: np.ndarray) -> tuple[np.ndarray, float
     cos = np.cos(np.radians(FACET_ANGLE_DEG))
     fn = np.asarray(mesh.face_normals)
     centres = np.asarray(mesh.triangles_center)
-    cand = np.flatnonzero(fn @ b > cos)
-    if len(cand) < 3:
-        return b, float((mesh.vertices @ b).max()), False
-    h = centres[cand] @ b
-    faces = cand[h > h.max() - BASE_BAND_MM]
     area = np.asarray(mesh.area_faces)
+    # a wavy base's hull side may lean BASE_SEED_ANGLE_DEG from it: first a coarse fit to the faces within that
+    # angle, then the side's faces within FACET_ANGLE_DEG of that fit
+    seed = b
+    for angle in (BASE_SEED_ANGLE_DEG, FACET_ANGLE_DEG):
+        cand = np.flatnonzero(fn @ seed > np.cos(np.radians(angle)))
+        if len(cand) < 3:
+            return b, float((mesh.vertices @ b).max()), False
+        h = centres[cand] @ seed
+        faces = cand[h > h.max() - BASE_BAND_MM]
+        if angle == FACET_ANGLE_DEG:
+            break
+        w = area[faces]
+        c = (centres[faces] * w[:, None]).sum(axis=0) / w.sum()
+        fit = np.linalg.svd((centres[faces] - c) * np.sqrt(w)[:, None], full_matrices=False)[2][-1]
+        fit = fit if fit @ b > 0 else -fit
+        if fit @ b > np.cos(np.radians(BASE_SEED_ANGLE_DEG)):
+            seed = fit
     side = faces
-    n = b
+    b = n = seed
     for tol in (*BASE_FIT_TOLERANCES_MM, None):
         # fit; then refit to the faces that lie in the fitted plane (not the rounded rim), as long as they keep
         # BASE_FIT_MIN_AREA of the side
@@ -363,10 +418,10 @@ def choose_entry(implant: trimesh.Trimesh, targets: Sequence[trimesh.Trimesh], *
             raise CaseError(f"implant: no flat side of the implant with the targets behind it; {_GIVE}")
         best = sides[0]
         b = best.normal
-        how = (f"default: the implant's base, the flat side of its hull holding the largest disc "
-               f"({best.disc_radius_mm:.1f} mm) that its surface lies on ({100 * best.contact:.0f} %) with "
-               f"{100 * best.behind:.0f} % of the targets behind it, {best.away_deg:.0f} deg from the direction "
-               f"away from the targets")
+        how = (f"default: the implant's base, the side of its hull whose section {SECTION_DEPTHS_MM[0]:g} mm behind "
+               f"holds the largest disc ({best.disc_radius_mm:.1f} mm; {100 * best.steep:.0f} % of the one "
+               f"{SECTION_DEPTHS_MM[1]:g} mm behind: a cut), with {100 * best.behind:.0f} % of the targets behind it, "
+               f"{best.away_deg:.0f} deg from the direction away from the targets")
     staircase = stack_normal is not None and abs(float(stack_normal @ b)) < np.cos(np.radians(STAIRCASE_ANGLE_DEG))
     removed = 0.0
     level = None
