@@ -29,13 +29,17 @@ from .contours import MeshCleaning, Overlap, _cleaning_note, _contours, _interse
 from .records import EntryZone, MeshData, Structure
 from .status import CaseError
 
+#: structure and case names become file and folder names (out/<case>/, coverage_<target>.png): a letter or
+#: digit, then letters, digits, "_", "-" or "." (the import's own renaming), at most 64 characters
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+Name = Annotated[str, Field(pattern=NAME_PATTERN)]
 PosFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
 Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 
 
 class _Block(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=False)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False, strict=True)
 
 
 class ImplantSpec(_Block):
@@ -50,13 +54,13 @@ class EntrySpec(_Block):
 
 
 class TargetSpec(_Block):
-    name: str
+    name: Name
     mesh: str
     prescription_gy: PosFloat
 
 
 class OarSpec(_Block):
-    name: str
+    name: Name
     mesh: str
     d2cc_limit_gy: PosFloat
 
@@ -322,7 +326,7 @@ class DicomSpec(_Block):
 
 
 class CaseSpec(_Block):
-    name: str
+    name: Name
     description: str = ""
     implant: ImplantSpec
     entry: EntrySpec
@@ -340,12 +344,6 @@ class CaseSpec(_Block):
     interstitial: InterstitialSpec | None = None
     dicom: DicomSpec | None = None
 
-    @field_validator("name")
-    @classmethod
-    def _name_ok(cls, v: str) -> str:
-        if not v or any(c in v for c in "/\\ \t\n"):
-            raise ValueError("expected a non-empty name without spaces or slashes")
-        return v
 
 
 @dataclass(frozen=True, slots=True)
@@ -364,6 +362,9 @@ class Case:
     notes: tuple[str, ...] = ()  # one human sentence each: what loading changed or accepted (clips, cleaning)
     overlaps: tuple[Overlap, ...] = ()
     cleaning: tuple[MeshCleaning, ...] = ()
+    #: SHA-256 of the case file's bytes and its mesh files' (implant, voids, targets, OARs, in that order): what
+    #: plan.json records, and what ``jointopt verify`` compares
+    content_sha256: str = ""
 
     @property
     def channel(self) -> ChannelSpec:
@@ -384,9 +385,10 @@ class Case:
         return replace(self, spec=self.spec.model_copy(update={"tandem": None, "interstitial": None}))
 
     def with_seed(self, seed: int) -> "Case":
+        from dataclasses import replace
+
         spec = self.spec.model_copy(update={"planner": self.spec.planner.model_copy(update={"seed": seed})})
-        return Case(self.name, self.description, self.path, spec, self.implant, self.voids, self.entry,
-                    self.targets, self.oars, self.notes, self.overlaps, self.cleaning)
+        return replace(self, spec=spec)
 
 
 def load_case(path: str | Path) -> Case:
@@ -398,6 +400,9 @@ def load_case(path: str | Path) -> Case:
         spec = CaseSpec.model_validate(raw)
     except ValidationError as exc:
         raise CaseError(f"{label}: {first_error(exc)}") from None
+    from .limits import check_ranges
+
+    check_ranges(spec, label)
     return _build(spec, path)
 
 
@@ -427,6 +432,9 @@ def first_error(exc: ValidationError) -> str:
         return f"{loc}: unknown key"
     if kind == "missing":
         return f"{loc}: missing required key"
+    if kind == "string_pattern_mismatch" and str(err["loc"][-1]) == "name":
+        return (f"{loc}: expected a file-safe name (a letter or digit, then letters, digits, _ - or ., at most 64 "
+                f"characters), got {err.get('input')!r}")
     if kind in ("finite_number",):
         return f"{loc}: expected a finite number, got {err.get('input')!r}"
     msg = err["msg"]
@@ -461,6 +469,9 @@ def _build(spec: CaseSpec, path: Path) -> Case:
         return mesh
 
     implant = load(spec.implant.mesh, "implant.mesh")
+    from .limits import check_extent
+
+    check_extent(float(np.ptp(np.asarray(implant.vertices_mm), axis=0).max()), label)
     voids = tuple(load(v, f"implant.voids.{i}") for i, v in enumerate(spec.implant.voids))
     targets = tuple(Structure(t.name, load(t.mesh, f"targets.{i}.mesh"), prescription_gy=t.prescription_gy)
                     for i, t in enumerate(spec.targets))
@@ -474,6 +485,10 @@ def _build(spec: CaseSpec, path: Path) -> Case:
     normal = normal / nn
     center = np.asarray(spec.entry.center_mm, dtype=float)
     tm = implant.to_trimesh()
+    bodies = int(tm.body_count)
+    if bodies != 1:
+        raise CaseError(f"{label}: implant.mesh: expected one closed body, {spec.implant.mesh} has {bodies} (an "
+                        f"implant prints as one piece; give a cavity inside it as implant.voids)")
     _, dist, _ = trimesh.proximity.closest_point(tm, center[None])
     if dist[0] > TOL.entry_center_surface_mm:
         raise CaseError(f"{label}: entry.center_mm: expected a point on the implant surface (within "
@@ -496,7 +511,16 @@ def _build(spec: CaseSpec, path: Path) -> Case:
             raise CaseError(f"{label}: {block}.diameter_mm: expected at most channel.diameter_mm = {ch.diameter_mm:g} "
                             f"(guides are printed and checked at the channel diameter), got {g.diameter_mm:g}")
     return Case(spec.name, spec.description, path.resolve(), spec, implant, voids, entry, targets, oars,
-                notes, tuple(o_.record for o_ in overlaps), tuple(cleaning))
+                notes, tuple(o_.record for o_ in overlaps), tuple(cleaning), _content_sha256(path, spec))
+
+
+def _content_sha256(path: Path, spec: CaseSpec) -> str:
+    import hashlib
+
+    h = hashlib.sha256(path.read_bytes())
+    for rel in [spec.implant.mesh, *spec.implant.voids, *(t.mesh for t in spec.targets), *(o.mesh for o in spec.oars)]:
+        h.update(b"\0" + (path.parent / rel).read_bytes())
+    return h.hexdigest()
 
 
 def _check_tandem(spec: TandemSpec, implant: trimesh.Trimesh, entry: EntryZone, label: str) -> None:
