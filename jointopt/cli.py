@@ -6,6 +6,7 @@ broken clearance grid, a rule violation or a printable file that failed its chec
 plan.json and summary.md)."""
 from __future__ import annotations
 
+import signal
 import sys
 from pathlib import Path
 from typing import Optional
@@ -44,14 +45,23 @@ def _fail(msg: str, code: int = 2):
     raise typer.Exit(code)
 
 
-def _load(case_file: Path, seed: int | None):
-    """The validated case (with the seed override), or exit 2 with the one-line reason."""
+_MEMORY_HELP = ("memory budget in GiB: a case whose grids and dose matrices are estimated to need more is refused "
+                "before any work (default: 75 % of the machine's memory)")
+
+
+def _load(case_file: Path, seed: int | None, max_memory_gb: float | None = None):
+    """The validated case (with the seed override) within the memory budget, or exit 2 with the one-line
+    reason."""
     from .case import load_case
+    from .limits import check_memory
 
     if seed is not None and seed < 0:
         _fail(f"--seed: expected a non-negative integer, got {seed}")
+    if max_memory_gb is not None and not (0 < max_memory_gb < float("inf")):
+        _fail(f"--max-memory-gb: expected a positive number, got {max_memory_gb}")
     try:
         case = load_case(case_file)
+        check_memory(case, max_memory_gb)
     except CaseError as exc:
         _fail(str(exc))
     return case if seed is None else case.with_seed(seed)
@@ -68,7 +78,8 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
           force: bool = typer.Option(False, "--force", help="replace jointopt's own files in --out even when other "
                                                            "files are there (those are never touched)"),
           report: bool = typer.Option(True, help="write report.html (--no-report: skip its figures, a few "
-                                                 "seconds per plan)")):
+                                                 "seconds per plan)"),
+          max_memory_gb: Optional[float] = typer.Option(None, "--max-memory-gb", help=_MEMORY_HELP)):
     """Plan channels for a case and write plan.json, implant.stl, implant.3mf, channels.stl, summary.md,
     dwells.csv and report.html (and the DICOM RT files with --dicom).
 
@@ -80,7 +91,7 @@ def solve(case_file: Path = typer.Argument(..., help="case YAML"),
         _fail(f"--method: expected one of {', '.join(METHODS)}, got {method!r}")
     if dicom and not dose:
         _fail("--dicom: the DICOM export needs the dwell times; drop --no-dose")
-    case = _load(case_file, seed)
+    case = _load(case_file, seed, max_memory_gb)
     out_dir = out if out is not None else Path("out") / case.name / method
     try:
         check_target(OutputTarget(out_dir, "plan", case.name, method, force))
@@ -162,7 +173,8 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
                                                        "comparison in OUT/<case>/compare/"),
             seed: Optional[int] = typer.Option(None, help="override planner.seed"),
             force: bool = typer.Option(False, "--force", help="replace jointopt's own files in the output "
-                                                             "directories even when other files are there")):
+                                                             "directories even when other files are there"),
+            max_memory_gb: Optional[float] = typer.Option(None, "--max-memory-gb", help=_MEMORY_HELP)):
     """Run several methods on one case; write the seed's Table I, coverage curves and layout pictures.
 
     Exit code 3 when a printed method's plan failed (reasons in its plan.json)."""
@@ -173,7 +185,7 @@ def compare(case_file: Path = typer.Argument(..., help="case YAML"),
     bad = [m for m in names if m not in METHODS]
     if not names or bad:
         _fail(f"--methods: expected a comma-separated subset of {', '.join(METHODS)}, got {methods!r}")
-    case = _load(case_file, seed)
+    case = _load(case_file, seed, max_memory_gb)
     with console.status("comparing") as st:
         try:
             res = run_compare(case, names, out, force=force,
@@ -225,6 +237,10 @@ def verify(plan_file: Path = typer.Argument(..., help="plan.json, or an output d
         _fail(str(exc))
     for v in report.violations:
         console.print(f"VIOLATION {v}", markup=False, highlight=False, soft_wrap=True)
+    if report.plan_failures:  # solve marked it failed: whatever its channels, it is not a plan to deliver
+        for r in report.plan_failures:
+            err_console.print(f"plan failed: {r}", markup=False, highlight=False, soft_wrap=True)
+        raise typer.Exit(EXIT_PLAN_FAILED)
     if report.violations:
         console.print(f"{len(report.violations)} violation(s) in {report.n_channels} channel(s) of {report.plan_path}",
                       markup=False, highlight=False, soft_wrap=True)
@@ -482,12 +498,39 @@ def _print_robustness(record: dict) -> None:
                   + ", ".join(f"{k} {100 * v:.1f} %" for k, v in w["per_oar"].items()) + ")", markup=False)
 
 
+#: exit code after SIGTERM (128 + 15, the shell's convention)
+EXIT_TERMINATED = 143
+
+
+class Terminated(BaseException):
+    """Raised by the SIGTERM handler: the command unwinds like after Ctrl-C (its staging folder removed, its
+    workers killed first), so nothing is left behind."""
+
+
+def _on_sigterm(signum, frame):
+    from .parallel import kill_workers
+
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)  # once: the unwinding is not interrupted again
+    kill_workers()
+    raise Terminated()
+
+
 def main() -> None:  # console script entry point
+    try:
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread
+        previous = None
     try:
         app()
     except CaseError as exc:  # safety net: bad input never shows a traceback
         err_console.print(f"error: {exc}", markup=False, soft_wrap=True)
         sys.exit(2)
+    except Terminated:
+        err_console.print("terminated (SIGTERM); unfinished output removed", markup=False)
+        sys.exit(EXIT_TERMINATED)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

@@ -9,11 +9,17 @@ serial loop's: every task must take its own random stream (never one shared acro
 :data:`MAX_WORKERS`); 1 runs everything in-process. The test runner and the Dask workers of ``jointopt sweep``
 set it to 1 (they already run one task per core), and a daemonic process (which may not have children) runs
 serially too.
+
+No worker outlives its parent: each asks the kernel for SIGKILL when the parent dies (``PR_SET_PDEATHSIG``, so
+a SIGKILL of the command takes its workers with it), and :func:`kill_workers` (the command's SIGTERM handler)
+kills them before the command unwinds.
 """
 from __future__ import annotations
 
+import ctypes
 import multiprocessing as mp
 import os
+import signal
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Callable, Sequence, TypeVar
 
@@ -57,10 +63,35 @@ def _run(i: int):
     return _TASK(i)  # type: ignore[misc]
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """Worker initializer: SIGKILL when the parent dies (Linux), default signal handlers (not the command's)."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):  # pragma: no cover - not Linux
+        pass
+    if os.getppid() != parent_pid:  # the parent died before the request took effect
+        os._exit(1)
+
+
+def kill_workers() -> int:
+    """SIGKILL every live child process of this one (the forked workers); how many."""
+    children = mp.active_children()
+    for p in children:
+        p.kill()
+    for p in children:
+        p.join(timeout=5)
+    return len(children)
+
+
 def _pool(n: int, task: Callable) -> ProcessPoolExecutor:
     global _TASK
     _TASK = task
-    return ProcessPoolExecutor(n, mp_context=mp.get_context("fork"))
+    return ProcessPoolExecutor(n, mp_context=mp.get_context("fork"), initializer=_die_with_parent,
+                               initargs=(os.getpid(),))
 
 
 def fork_map(fn: Callable[[T], R], items: Sequence[T], *, n_workers: int | None = None) -> list[R]:

@@ -14,7 +14,13 @@ work is done and again at commit:
   ``force``: then only jointopt's own unchanged files are replaced and every other file stays; a new file whose
   name is taken by a foreign file is still refused.
 
-Directories get the user's normal permissions (the umask), not the 0700 of a temporary directory.
+Directories get the user's normal permissions (the umask), not the 0700 of a temporary directory. The destination
+is checked writable before any work (a temporary directory made and removed where the staging will go), and the
+folders a command had to create are removed again if it fails.
+
+The staging directory is named ``.<name>.jointopt-staging-<host>-<pid>-<random>`` beside the destination. A
+command killed by SIGKILL cannot remove it; the next command writing to the same destination removes every such
+folder of this host whose process no longer runs and that holds only plain files (nothing else is touched).
 """
 from __future__ import annotations
 
@@ -22,7 +28,9 @@ import hashlib
 import json
 import os
 import shutil
+import socket
 import tempfile
+import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,12 +106,92 @@ def _survey(d: Path, target: OutputTarget) -> _Survey:
     return _Survey(tuple(own), tuple(foreign), same, doc is not None)
 
 
+def _host_tag() -> str:
+    return f"{zlib.crc32(socket.gethostname().encode()):08x}"
+
+
+def _staging_prefix(d: Path, tag: str, pid: int | None = None) -> str:
+    return f".{d.name}{tag}{_host_tag()}-{os.getpid() if pid is None else pid}-"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_staging(d: Path) -> list[Path]:
+    """Remove the staging folders that a killed command left beside ``d`` (see the module docstring): this host's,
+    of a process that no longer runs, holding only plain files. Returns what was removed."""
+    parent = d.parent
+    removed = []
+    if not parent.is_dir():
+        return removed
+    for tag in (_STAGING_TAG, _OLD_TAG):
+        head = f".{d.name}{tag}{_host_tag()}-"
+        for p in parent.iterdir():
+            if not p.name.startswith(head) or p.is_symlink() or not p.is_dir():
+                continue
+            pid = p.name[len(head):].split("-", 1)[0]
+            if not pid.isdigit() or _alive(int(pid)):
+                continue
+            if tag == _OLD_TAG and not d.exists():
+                continue  # killed between the swaps: the old output is the only copy
+            try:
+                entries = list(p.iterdir())
+            except OSError:
+                continue
+            if all(e.is_file() and not e.is_symlink() for e in entries):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(p)
+    return removed
+
+
+def _missing_parents(d: Path) -> list[Path]:
+    """The ancestors of ``d`` that do not exist, the outermost first."""
+    out = []
+    p = d.parent
+    while not p.exists() and p != p.parent:
+        out.append(p)
+        p = p.parent
+    return out[::-1]
+
+
+def _remove_empty(dirs: list[Path]) -> None:
+    for p in reversed(dirs):
+        try:
+            p.rmdir()
+        except OSError:
+            break
+
+
+def _probe_writable(d: Path) -> None:
+    """OutputError unless the staging directory can be made beside ``d`` (made and removed again)."""
+    made = _missing_parents(d)
+    try:
+        d.parent.mkdir(parents=True, exist_ok=True)
+        os.rmdir(tempfile.mkdtemp(prefix=_staging_prefix(d, _STAGING_TAG), dir=d.parent))
+    except OSError as exc:
+        raise OutputError(f"--out {d}: cannot be written ({exc.strerror or type(exc).__name__}); choose a "
+                          f"directory you may write to") from None
+    finally:
+        _remove_empty(made)
+
+
 def check_target(target: OutputTarget) -> None:
     """Raise :class:`OutputError` (one line naming the path and what to do) if writing ``target`` would delete
-    or overwrite anything jointopt did not write."""
+    or overwrite anything jointopt did not write, or if it cannot be written at all."""
     d = Path(target.path)
-    if d.is_symlink() or (d.exists() and not d.is_dir()):
+    if d.is_symlink():
+        raise OutputError(f"--out {d}: is a symbolic link (to {os.readlink(d)}); give the directory itself, or a "
+                          f"new one")
+    if d.exists() and not d.is_dir():
         raise OutputError(f"--out {d}: is an existing file, not a directory; choose a new or empty directory")
+    _probe_writable(d)
     if not d.exists():
         return
     s = _survey(d, target)
@@ -143,14 +231,20 @@ def staged_output(target: OutputTarget) -> Iterator[Path]:
     to ``target.path`` (with the manifest), on an exception it is removed and the destination is untouched."""
     check_target(target)
     d = Path(target.path)
+    made = _missing_parents(d)
     d.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{d.name}{_STAGING_TAG}", dir=d.parent))
+    remove_stale_staging(d)
+    staging = Path(tempfile.mkdtemp(prefix=_staging_prefix(d, _STAGING_TAG), dir=d.parent))
+    done = False
     try:
         yield staging
         _commit(target, staging)
+        done = True
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)
+        if not done:
+            _remove_empty(made)
 
 
 def _commit(target: OutputTarget, staging: Path) -> None:
@@ -171,7 +265,7 @@ def _commit(target: OutputTarget, staging: Path) -> None:
         return
     if not s.foreign:
         # only jointopt's own files: swap the directories, then remove the old one (it holds nothing else)
-        old = Path(tempfile.mkdtemp(prefix=f".{d.name}{_OLD_TAG}", dir=d.parent))
+        old = Path(tempfile.mkdtemp(prefix=_staging_prefix(d, _OLD_TAG), dir=d.parent))
         os.rmdir(old)
         os.replace(d, old)
         os.replace(staging, d)
