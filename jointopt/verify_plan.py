@@ -56,6 +56,11 @@ class _Entry(_Read):
 class _CaseRef(_Read):
     file: Annotated[str, Field(strict=True, min_length=1)]
     entry: _Entry
+    content_sha256: Optional[str] = None  # plans written before it was recorded have none
+    targets: dict = {}
+    oars: dict = {}
+    tandem: Optional[bool] = None
+    interstitial: Optional[bool] = None
 
 
 class _Channel(_Read):
@@ -111,6 +116,7 @@ class VerifyReport:
     n_channels: int
     min_clearance_mm: float | None  # least exact clearance over the channels; None when no rule check ran
     case: object = None  # the Case the plan was checked against (export-dicom exports with it)
+    plan_failures: tuple[str, ...] = ()  # the plan's own failure reasons when solve marked it "failed"
 
     @property
     def passed(self) -> bool:
@@ -127,6 +133,9 @@ def verify_plan_file(plan_path: str | Path, case_path: str | Path | None = None)
     checked.append(f"case: {cpath}")
     viol: list[str] = []
 
+    viol += _same_case(spec, raw, case, cpath)
+    checked.append("the case is the one the plan was made from: its content SHA-256 (case file and meshes) as "
+                   "recorded in plan.json, its targets and OARs, its tandem")
     viol += _parameters(spec, case)
     checked.append("plan parameters equal the case's: channel.diameter_mm, min_bend_radius_mm, wall_mm, "
                    "max_entry_angle_deg; dwell.step_mm, source, air_kerma_strength_U; case.entry center/normal/radius")
@@ -169,7 +178,10 @@ def verify_plan_file(plan_path: str | Path, case_path: str | Path | None = None)
     else:
         checked.append(f"geometric rules not applied: {spec.method} channels are applicator channels, not printed "
                        "into the implant")
-    return VerifyReport(path, cpath, tuple(viol), tuple(checked), len(spec.channels), min_clear, case)
+    failures = ()
+    if raw.get("status") == "failed":
+        failures = tuple(str(f) for f in (raw.get("failures") or ["(no reason recorded)"]))
+    return VerifyReport(path, cpath, tuple(viol), tuple(checked), len(spec.channels), min_clear, case, failures)
 
 
 def read_plan(path: Path) -> tuple[PlanSpec, dict]:
@@ -216,6 +228,26 @@ def _case_file(spec: PlanSpec, plan_path: Path) -> Path:
     """``case.file`` of the plan; a relative one is relative to the plan's directory."""
     p = Path(spec.case.file)
     return p if p.is_absolute() else plan_path.parent / p
+
+
+def _same_case(spec: PlanSpec, raw: dict, case, cpath: Path) -> list[str]:
+    """Violations when ``case`` is not the case the plan was made from."""
+    out = []
+    rec = spec.case.content_sha256
+    if rec and case.content_sha256 and rec != case.content_sha256:
+        out.append(f"case: {cpath} is not the case this plan was made from (its files' content SHA-256 "
+                   f"{case.content_sha256[:12]}..., plan.json records {rec[:12]}...)")
+    for kind, have in (("targets", [t.name for t in case.targets]), ("oars", [o.name for o in case.oars])):
+        planned = sorted(getattr(spec.case, kind))
+        if planned and planned != sorted(have):
+            out.append(f"case: its {kind} {sorted(have)} differ from the plan's {planned}")
+    for block in ("tandem", "interstitial"):
+        planned = getattr(spec.case, block)
+        have = getattr(case.spec, block) is not None
+        if planned is not None and planned != have:
+            out.append(f"case: it has {block} guides the plan was made without" if have else
+                       f"case: the plan was made with {block} guides the case lacks")
+    return out
 
 
 def _differs(a: float, b: float) -> bool:

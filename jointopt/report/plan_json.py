@@ -43,6 +43,9 @@ def case_summary(case) -> dict:
     return {
         "name": case.name,
         "file": str(case.path),
+        "content_sha256": case.content_sha256,
+        "tandem": case.spec.tandem is not None,
+        "interstitial": case.spec.interstitial is not None,
         "targets": {t.name: {"prescription_gy": t.prescription_gy, "volume_cm3": t.mesh.volume_mm3 / 1000}
                     for t in case.targets},
         "oars": {o.name: {"d2cc_limit_gy": o.d2cc_limit_gy, "volume_cm3": o.mesh.volume_mm3 / 1000}
