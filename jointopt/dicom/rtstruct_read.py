@@ -114,6 +114,8 @@ def _text(ds: pydicom.Dataset, keyword: str) -> str | None:
         return ""
     if isinstance(value, bytes):
         encoding = getattr(ds, "_character_set", None) or ["iso8859"]
+        if isinstance(encoding, str):  # pydicom gives one encoding as a str (a list of them otherwise)
+            encoding = [encoding]
         try:
             return pydicom.charset.decode_bytes(value, list(encoding), set()).strip("\x00 ").strip()
         except Exception:  # an undecodable value: keep what is printable

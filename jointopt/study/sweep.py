@@ -27,7 +27,7 @@ from ..status import CaseError
 from ..verify_plan import PLAN_FILE as PLAN_JSON
 from .results import RESULTS_DIR, record_row, write_results
 from .spec import Study, load_study
-from .task import Task, file_digest
+from .task import SHORT_HASH_CHARS, Task, file_digest
 
 TASK_JSON = "task.json"
 TASK_SCHEMA = "jointopt.sweep-task/1"
@@ -126,6 +126,9 @@ def _plan_into(stage: Path, task: Task, digest: str, case_text: str, load_case, 
             derived.write_text(case_text)
             t = time.perf_counter()
             case = load_case(derived)
+            from ..limits import check_memory
+
+            check_memory(case)  # refused in a second, not a MemoryError on a worker
             timings["load"] = time.perf_counter() - t
         # the plan names its case relative to its own directory, where case.yaml is written below
         case = replace(case, path=Path(CASE_YAML))
@@ -210,6 +213,31 @@ def _hashes(study: Study) -> list[str]:
     return digests
 
 
+def check_sweep_dir(out: Path) -> None:
+    """CaseError (one line) unless ``out`` is missing, empty, or holds only a sweep's own entries: ``results/``,
+    task directories (named by a short hex hash) and jointopt's staging folders. A
+    sweep writes into its folder, so a folder of the user's files is refused, as ``solve --out`` refuses one."""
+    import re
+
+    if not out.is_dir():
+        return
+    hexname = re.compile(rf"^[0-9a-f]{{{SHORT_HASH_CHARS}}}$")
+    for entry in sorted(out.iterdir()):
+        name = entry.name
+        if entry.is_symlink():
+            pass
+        elif name == RESULTS_DIR and entry.is_dir():
+            continue
+        elif hexname.match(name) and entry.is_dir():  # a task's folder (a killed task's may lack its manifest)
+            continue
+        elif name.startswith(".") and ".jointopt-" in name and entry.is_dir():
+            continue
+        others = sum(1 for _ in out.iterdir()) - 1
+        more = f" among {others + 1} entries" if others else ""
+        raise CaseError(f"--out {out}: holds files a sweep did not write ({name!r}{more}); choose a new or empty "
+                        f"directory (a sweep writes one folder per task and results/ there)")
+
+
 def run_sweep(study_path: str | Path, out_dir: str | Path, *, scheduler: str | None = None,
               n_workers: int | None = None, progress: Callable[[int, int, dict], None] | None = None,
               on_start: Callable[[int, int, str | None], None] | None = None, rerun: bool = False,
@@ -225,6 +253,7 @@ def run_sweep(study_path: str | Path, out_dir: str | Path, *, scheduler: str | N
     out = Path(out_dir).expanduser().resolve()
     if out.exists() and not out.is_dir():
         raise CaseError(f"--out {out}: is an existing file, not a directory")
+    check_sweep_dir(out)
     results_target = OutputTarget(out / RESULTS_DIR, "sweep-results", "")
     check_target(results_target)  # refuse before any work
     digests = _hashes(study)
