@@ -110,7 +110,7 @@ def test_failed_run_leaves_no_output(box_case, tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         solve(load_case(box_case), method="rrt", dose=False, out_dir=out)
     assert not out.exists()
-    assert list((tmp_path / "o").iterdir()) == []
+    assert not (tmp_path / "o").exists()  # the folder the run had to make is gone too
 
 
 def test_a_shared_environment_gives_the_same_plans(tmp_path):
