@@ -59,6 +59,11 @@ def test_an_unwritable_out_is_refused_before_any_work(box_case, tmp_path):
     assert blocker.read_text() == "mine"
 
 
+def test_export_dicom_to_an_unwritable_place_is_refused(gyn1_plan, tmp_path):
+    _, plan = gyn1_plan
+    _one_line_error(run_cli("export-dicom", plan, "--out", tmp_path / ("x" * 300)), "--out", "cannot be written")
+
+
 def test_out_a_symlink_gets_the_right_message(box_case, tmp_path):
     real = tmp_path / "real"
     real.mkdir()
@@ -361,6 +366,7 @@ def test_import_dicom_prints_no_spurious_warning(tmp_path):
 
     ds = pydicom.Dataset()  # no SpecificCharacterSet: pydicom's default encoding, one str
     ds[0x300A0002] = RawDataElement(Tag(0x300A0002), "SH", 6, b"Mould ", 0, True, True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
         assert _text(ds, "RTPlanLabel") == "Mould"
+    assert [str(w.message) for w in caught] == []

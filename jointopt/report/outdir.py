@@ -186,6 +186,13 @@ def check_target(target: OutputTarget) -> None:
     """Raise :class:`OutputError` (one line naming the path and what to do) if writing ``target`` would delete
     or overwrite anything jointopt did not write, or if it cannot be written at all."""
     d = Path(target.path)
+    try:
+        os.lstat(d)
+    except FileNotFoundError:
+        pass
+    except OSError as exc:  # a name too long, a parent that is a file, ...
+        raise OutputError(f"--out {d}: cannot be written ({exc.strerror or type(exc).__name__}); choose a "
+                          f"directory you may write to") from None
     if d.is_symlink():
         raise OutputError(f"--out {d}: is a symbolic link (to {os.readlink(d)}); give the directory itself, or a "
                           f"new one")
