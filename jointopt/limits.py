@@ -52,14 +52,16 @@ RANGES: dict[str, tuple[float, float, str, str]] = {
 IMPLANT_EXTENT_MM = (5.0, 500.0)
 #: the default memory budget: this share of the machine's memory
 MEMORY_FRACTION = 0.75
-#: bytes per clearance-grid node while it is built (the exact distances, signs, the trilinear table: measured
-#: on gyn1, peak RSS growth / nodes, rounded up)
-GRID_BYTES_PER_NODE = 48
-#: bytes per dose-matrix entry (float64) and per dose point (coordinates, flags)
+#: bytes per clearance-grid node while it is built (exact distances, signs, the trilinear table): measured on
+#: gyn1 at 0.35 mm (5.1e6 nodes), 154 bytes of peak RSS growth per node
+GRID_BYTES_PER_NODE = 160
+#: bytes per dose-matrix entry (float64) and per dose point (coordinates, flags): an upper bound (the dose
+#: stages subsample and hold fewer)
 DOSE_ENTRY_BYTES = 8
 POINT_BYTES = 64
-#: the rest of a plan (meshes, libraries, the solver): measured on gyn1
-BASE_BYTES = 600 * 2**20
+#: the rest of a plan (imports, meshes, solvers). gyn1 `optimized`, one worker: peak RSS 380 MiB measured,
+#: 0.87 GiB estimated (the estimate errs high)
+BASE_BYTES = 300 * 2**20
 
 
 def _items(doc, parts: list[str], prefix: str = "") -> Iterable[tuple[str, object]]:

@@ -314,7 +314,7 @@ def test_every_range_is_documented():
 
 
 def test_a_case_beyond_the_memory_budget_is_refused_within_a_second(tmp_path):
-    """An implant 45 cm across at the default grid spacing (1.7e8 nodes, ~8 GiB), with a 4 GiB budget: refused
+    """An implant 45 cm across at the default grid spacing (1.8e8 nodes, ~26 GiB), with a 4 GiB budget: refused
     from the estimate, naming the setting; a small budget refuses gyn1, naming its largest item."""
     big = box_mesh([450, 400, 400], [0, 0, 200])
     target = trimesh.creation.icosphere(subdivisions=2, radius=6.0)
