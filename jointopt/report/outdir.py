@@ -29,6 +29,7 @@ import json
 import os
 import shutil
 import socket
+import stat
 import tempfile
 import zlib
 from contextlib import contextmanager
@@ -169,6 +170,11 @@ def _remove_empty(dirs: list[Path]) -> None:
             break
 
 
+def _unwritable(d: Path, exc: OSError) -> OutputError:
+    return OutputError(f"--out {d}: cannot be written ({exc.strerror or type(exc).__name__}); choose a directory "
+                       f"you may write to")
+
+
 def _probe_writable(d: Path) -> None:
     """OutputError unless the staging directory can be made beside ``d`` (made and removed again)."""
     made = _missing_parents(d)
@@ -176,30 +182,29 @@ def _probe_writable(d: Path) -> None:
         d.parent.mkdir(parents=True, exist_ok=True)
         os.rmdir(tempfile.mkdtemp(prefix=_staging_prefix(d, _STAGING_TAG), dir=d.parent))
     except OSError as exc:
-        raise OutputError(f"--out {d}: cannot be written ({exc.strerror or type(exc).__name__}); choose a "
-                          f"directory you may write to") from None
+        raise _unwritable(d, exc) from None
     finally:
         _remove_empty(made)
 
 
-def check_target(target: OutputTarget) -> None:
+def check_target(target: OutputTarget, *, probe: bool = True) -> None:
     """Raise :class:`OutputError` (one line naming the path and what to do) if writing ``target`` would delete
-    or overwrite anything jointopt did not write, or if it cannot be written at all."""
+    or overwrite anything jointopt did not write, or (``probe``: before any work) if it cannot be written."""
     d = Path(target.path)
     try:
-        os.lstat(d)
+        st = os.lstat(d)
     except FileNotFoundError:
-        pass
+        st = None
     except OSError as exc:  # a name too long, a parent that is a file, ...
-        raise OutputError(f"--out {d}: cannot be written ({exc.strerror or type(exc).__name__}); choose a "
-                          f"directory you may write to") from None
-    if d.is_symlink():
+        raise _unwritable(d, exc) from None
+    if st is not None and stat.S_ISLNK(st.st_mode):
         raise OutputError(f"--out {d}: is a symbolic link (to {os.readlink(d)}); give the directory itself, or a "
                           f"new one")
-    if d.exists() and not d.is_dir():
+    if st is not None and not stat.S_ISDIR(st.st_mode):
         raise OutputError(f"--out {d}: is an existing file, not a directory; choose a new or empty directory")
-    _probe_writable(d)
-    if not d.exists():
+    if probe:
+        _probe_writable(d)
+    if st is None:
         return
     s = _survey(d, target)
     if not s.foreign and (s.same_identity or not s.own):
@@ -259,7 +264,7 @@ def _commit(target: OutputTarget, staging: Path) -> None:
     doc = _manifest_doc(target, staging)
     (staging / MANIFEST).write_text(json.dumps(doc, indent=1))
     os.chmod(staging, 0o777 & ~_umask())
-    check_target(target)  # again: the destination may have changed while the command ran
+    check_target(target, probe=False)  # again: the destination may have changed while the command ran
     if not d.exists():
         os.replace(staging, d)
         return

@@ -222,19 +222,18 @@ def check_sweep_dir(out: Path) -> None:
     if not out.is_dir():
         return
     hexname = re.compile(rf"^[0-9a-f]{{{SHORT_HASH_CHARS}}}$")
-    for entry in sorted(out.iterdir()):
-        name = entry.name
-        if entry.is_symlink():
-            pass
-        elif name == RESULTS_DIR and entry.is_dir():
-            continue
-        elif hexname.match(name) and entry.is_dir():  # a task's folder (a killed task's may lack its manifest)
-            continue
-        elif name.startswith(".") and ".jointopt-" in name and entry.is_dir():
-            continue
-        others = sum(1 for _ in out.iterdir()) - 1
-        more = f" among {others + 1} entries" if others else ""
-        raise CaseError(f"--out {out}: holds files a sweep did not write ({name!r}{more}); choose a new or empty "
+
+    def own(entry: Path) -> bool:
+        if entry.is_symlink() or not entry.is_dir():
+            return False
+        return (entry.name == RESULTS_DIR or bool(hexname.match(entry.name))  # a killed task's may lack a manifest
+                or (entry.name.startswith(".") and ".jointopt-" in entry.name))
+
+    entries = sorted(out.iterdir())
+    foreign = [e.name for e in entries if not own(e)]
+    if foreign:
+        more = f" among {len(entries)} entries" if len(entries) > 1 else ""
+        raise CaseError(f"--out {out}: holds files a sweep did not write ({foreign[0]!r}{more}); choose a new or empty "
                         f"directory (a sweep writes one folder per task and results/ there)")
 
 
