@@ -182,13 +182,16 @@ RNG_GUIDES = 17  # guides planned by the arc-RRT: [seed, RNG_GUIDES, channel id]
 RNG_ROBUSTNESS = 19  # robustness displacements: [seed, RNG_ROBUSTNESS, sample]
 RNG_ROBUST_SCENARIOS = 23  # the robust optimizer's scenarios (``robust:``): [robust.seed, RNG_ROBUST_SCENARIOS, scenario]
 RNG_ROBUST_TIPS = 29  # needle-tip errors: [robust.seed, RNG_ROBUST_TIPS, scenario, needle key]
-#: needles: tissue rules checked at points this far apart (mm); candidates per target: this many exit points,
-#: each with this many directions (towards the centroid and towards points spread over the target, on a grid
-#: of this spacing)
+#: needles: tissue rules checked at points this far apart (mm). Candidates (issue 28, clinical scale): exit points
+#: on a surface grid of this spacing (mm); per exit, the outward normal and rings of directions at these
+#: fractions of ``max_exit_angle_deg`` (fraction, count); each ray followed every NEEDLE_RAY_STEP_MM; target
+#: points on a grid of NEEDLE_TARGET_GRID_MM (the nearest aim); at most NEEDLE_MAX_CANDIDATES kept, spread
 NEEDLE_CHECK_SPACING_MM = 0.1
-NEEDLE_EXITS_PER_TARGET = 24
-NEEDLE_DIRECTIONS_PER_EXIT = 5
+NEEDLE_EXIT_SPACING_MM = 2.5
+NEEDLE_CONE_RINGS = ((1 / 3, 6), (2 / 3, 10), (1.0, 14))
+NEEDLE_RAY_STEP_MM = 1.0
 NEEDLE_TARGET_GRID_MM = 2.0
+NEEDLE_MAX_CANDIDATES = 1500
 #: column generation: a selection objective (mean V100 on the subsample) at or above this is saturated: the
 #: subsample is doubled (up to the full grid) until it is not, so candidates can be priced
 SELECTION_SATURATED = 0.999

@@ -88,12 +88,13 @@ def test_needles_reach_the_distant_tumour(parametrial):
 
 @pytest.mark.slow
 def test_the_joint_refinement_is_used_when_it_verifies(parametrial):
-    """Both parametrial plans' joint refinement verifies and is shorter than the sequential result; its channels at
+    """The parametrial plans' joint refinement verifies and is shorter than the sequential result; its channels at
     their length bound read a few nanometres longer than their seeds, and keeping those seeds (the rule before
     TOL.refine_length_mm) broke the separation of the set, so the joint result was thrown away."""
     _, implant_only, icis, _ = parametrial
-    for plan in (implant_only, icis):
-        r = plan.refinement
+    joint = [p.refinement for p in (implant_only, icis) if sum(c.kind == "implant" for c in p.channels) > 1]
+    assert implant_only.refinement in joint  # (the plan with needles may have one implant channel: nothing joint)
+    for r in joint:
         assert r.mode == "joint", r.detail["joint_reason"]
         assert r.final_length_mm < r.detail["sequential_length_mm"] - 0.01, r
 
@@ -201,7 +202,9 @@ def test_plan_json_records_needles(parametrial):
     for n in _needles_json(on_disk):
         assert set(("exit_mm", "lead_mm", "dwell_times_s")) <= set(n)
         assert len(n["dwell_times_s"]) == len(n["dwell_positions_mm"])
-    assert on_disk["selection"]["added_needles"] == len(_needles_json(on_disk))
+    rows = on_disk["needle_counts"]["rows"]  # column generation placed the last row's; the chosen row is written
+    assert on_disk["selection"]["added_needles"] == rows[-1]["needles"]
+    assert on_disk["needle_counts"]["chosen"] == len(_needles_json(on_disk))
 
 
 # ------------------------------------------------------------------------------------------ the needle-count table
@@ -280,3 +283,47 @@ def test_choose_count(rows, choose, want):
 
     spec = InterstitialSpec.model_validate({"choose": choose})
     assert choose_count(rows, spec)[0] == want
+
+
+def test_clear_of_is_the_exact_distance_test(tmp_path):
+    """OarTrees.clear_of (a vertex k-d tree bound, exact distances only where the bound cannot decide) answers
+    what the exact distance answers, on both sides of the threshold."""
+    case = load_case(phantoms.write_blocked_case(tmp_path))
+    trees = OarTrees(case)
+    rng = np.random.default_rng(3)
+    for k, o in enumerate(case.oars):
+        V = np.asarray(o.mesh.vertices_mm, dtype=np.float64)
+        P = V.mean(axis=0) + rng.normal(0.0, np.ptp(V, axis=0).max(), (4000, 3))
+        d = trees.distance_mm(k, P)
+        for need in (0.5, 5.0, 12.0):
+            got = trees.clear_of(k, P, need)
+            assert np.array_equal(got, d >= need)
+            assert got.any() and (~got).any()
+
+
+def test_candidates_at_clinical_scale_on_a_cervix_phantom(tmp_path):
+    """Issue 28: >= 500 candidates from a surface grid of exits, every one within the exit cone of its exit's
+    outward normal, within max_depth_mm, and keeping every tissue rule (the OAR margin, the separation from the
+    tandem) by the exact check; several exits along the implant axis (a template's direction) among them."""
+    import trimesh
+
+    from jointopt.channels.guides import tandem_pose
+    from jointopt.testing.cervix import write_cervix_case
+
+    case = load_case(write_cervix_case(tmp_path, "cervix_icis_bilateral"))
+    spec = case.spec.interstitial
+    tandem = tandem_pose(case)
+    trees = OarTrees(case)
+    cands = needle_candidates(case, tandem=tandem, trees=trees)
+    assert len(cands) >= 500
+    E = np.array([c.exit_mm for c in cands])
+    D = np.array([c.direction for c in cands])
+    implant = case.implant.to_trimesh()
+    _, dist, fi = trimesh.proximity.closest_point(implant, E)
+    assert dist.max() < 1e-6
+    cosang = np.einsum("ij,ij->i", implant.face_normals[fi], D)
+    assert np.degrees(np.arccos(np.clip(cosang, -1, 1))).max() <= spec.max_exit_angle_deg + 1e-6
+    assert max(c.length_mm for c in cands) <= spec.max_depth_mm + 1e-9
+    assert all(not tissue_violations(case, c, others=(tandem,), trees=trees) for c in cands)
+    axis = -np.asarray(case.entry.normal)
+    assert (D @ axis > 1 - 1e-9).sum() >= 10

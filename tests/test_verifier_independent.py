@@ -221,7 +221,7 @@ AGREE_MM = 0.05
 def _agree(case, axes, *, strict: bool):
     viol, ev, rep = _both(case, axes)
     assert viol == [] and rep.passed, (viol, rep.violations)
-    assert sorted(ev) == [c.channel_id for c in rep.checks]
+    assert sorted(ev) == sorted(c.channel_id for c in rep.checks)  # (each in its own order: the layout's)
     for c in rep.checks:
         e = ev[c.channel_id]
         diff = c.min_clearance_mm - e.min_clearance_mm

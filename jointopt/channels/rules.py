@@ -204,7 +204,7 @@ def _guide_length_mm(case, kind: str) -> float | None:
 def guide_separation_violations(case, channels) -> list[str]:
     """Needles keep ``interstitial.separation_mm`` in tissue from each other and from the tandem."""
     from .guides import pose_of
-    from .needles import _tissue_distance
+    from .needles import tissue_distance_mm
 
     guides = []
     for c in channels:
@@ -218,7 +218,7 @@ def guide_separation_violations(case, channels) -> list[str]:
             (ci, ki, pi), (cj, kj, pj) = guides[i], guides[j]
             if ChannelKind.NEEDLE not in (ki, kj) or spec is None:
                 continue
-            d = _tissue_distance(pi, pj)
+            d = tissue_distance_mm(pi, pj)
             if d < spec.separation_mm - TOL.verify_distance_mm:
                 out.append(f"channels {ci} and {cj} ({ki}, {kj}): {d:.3f} mm apart in tissue, below "
                            f"interstitial.separation_mm {spec.separation_mm:g}")

@@ -31,7 +31,7 @@ from ..candidates import generate_superset
 from ..channels import ChannelObstacles
 from ..channels.guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide, pose_of
 from ..channels.layout import plan_layout
-from ..channels.needles import OarTrees, needle_candidates, tissue_violations
+from ..channels.needles import OarTrees, needle_candidates, tissue_distance_mm
 from ..channels.problem import make_planner, plan_segment
 from ..channels.rrt import RRTOptions
 from ..constants import (OBSTACLE_SPACING_MM, PRECHECK_TIME_LIMIT_S, RNG_ADDED, RNG_PRECHECK, RNG_SELECTION_POINTS,
@@ -110,7 +110,7 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
                     "log": log, "timings_s": timings, "v150_max_percent": dspec.v150_max_percent,
                     "dose_points_per_structure": sel.max_points}
     t1 = time.perf_counter()
-    oar_trees = OarTrees(case)  # the needles' tissue checks, candidates and fits (16 ms on gyn1)
+    oar_trees = OarTrees(case)  # the needles' tissue checks (16 ms on gyn1)
     needles = needle_columns(case, env, fixed, oar_trees)
     pool = [Column("segment", int(c.id), c.dwell_positions_mm,
                    np.repeat(c.direction[None], len(c.dwell_positions_mm), 0), segment=c) for c in cands] + needles
@@ -159,7 +159,7 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
             status = Status.BUDGET
             break
         fits = [i for i, c in enumerate(pool)
-                if i not in used and room[c.kind] and c.fits(placed, placed_poses, case, oar_trees)]
+                if i not in used and room[c.kind] and c.fits(placed, placed_poses, case)]
         entry = {"iteration": it, "objective": lp.objective, "v100": [float(x) for x in lp.v100_fraction],
                  "fitting_candidates": len(fits)}
         if not fits:
@@ -254,7 +254,7 @@ class Column:
     def label(self):
         return int(self.id) if self.kind == "segment" else f"n{self.id}"
 
-    def fits(self, placed: ChannelObstacles, poses, case, trees: OarTrees | None = None) -> bool:
+    def fits(self, placed: ChannelObstacles, poses, case) -> bool:
         sep = case.channel.separation_mm
         if self.kind == "segment":
             c = self.segment
@@ -262,7 +262,10 @@ class Column:
         lead = self.pose.exit_mm - np.linspace(0.0, self.lead_mm, 8)[:, None] * self.pose.direction
         if placed.min_distance(lead, upper_bound_mm=sep + 1).min() < sep:
             return False
-        return not tissue_violations(case, self.pose, others=tuple(poses), trees=trees)
+        # the OAR rules of its own tissue part were checked when it was made (needle_candidates); what the
+        # channels placed since can break is the separation from their tissue parts
+        return not any(tissue_distance_mm(self.pose, o) < case.spec.interstitial.separation_mm - 1e-9
+                       for o in poses)
 
     def plan(self, case, env, placed, opts, seed: int, channel_id: int):
         if self.kind == "segment":
