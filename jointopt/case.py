@@ -162,6 +162,9 @@ class DoseSpec(_Block):
     dose_volume_method: str = "lp_sequence"  # "lp_sequence" (all dose points, jointopt.dose.optimize.lp_sequence) or "milp"
     lp_rounds: Annotated[int, Field(gt=0)] = LP_SEQUENCE_ROUNDS  # rounds of the LP sequence
     lp_polish: NonNegFloat = 0.5  # final LP counts target dose up to (1 + this) x prescription (lifts D90); 0 = off
+    # the LP sequence's starts, the best plan kept: "zero" (t = 0) and / or "uniform" (the points hottest under
+    # equal dwell times released first); a plan with needles also starts from the plan without its last needle
+    lp_starts: Annotated[list[Literal["zero", "uniform"]], Field(min_length=1)] = ["zero"]
     time_limit_s: PosFloat = DOSE_TIME_LIMIT_S
     export_grid_mm: PosFloat = 2.0  # RT Dose grid spacing (jointopt export-dicom / solve --dicom)
 

@@ -20,7 +20,7 @@ from .constants import GRID_ERROR_ALLOWANCE_SPACINGS, RNG_CANDIDATES, RNG_ENVIRO
 
 from .advice import plan_warnings
 from .candidates import CandidateSet, generate_candidates
-from .dose.stage import given_dose, plan_dose
+from .dose.stage import given_dose, nested_dose, plan_dose
 from .case import Case
 from .evaluate import COVERAGE_NS, coverage_radii, verify_channels
 from .geometry.meshes import grid_points_in_mesh
@@ -44,7 +44,7 @@ from .verifier import check_plan_geometry
 from .channels.guides import plan_guides
 from .channels.layout import plan_layout
 from .channels.baselines import plan_linear, plan_ring
-from .channels.clinical import clinical_times, delivered_source, plan_clinical
+from .channels.clinical import clinical_needles, clinical_times, delivered_source, plan_clinical
 from .select import plan_optimized
 from .select.needle_counts import needle_counts as plan_needle_counts
 
@@ -213,6 +213,10 @@ def solve(case: Case, *, method: str = "optimized", out_dir: Path | None = None,
                 dose_report = given_dose(case, layout.channels, times, source=source, air_kerma_strength_U=strength_U)
             elif chosen_dose is not None:  # (computed for the needle-count table: the same optimizer, same channels)
                 dose_report, times = chosen_dose
+            elif method == Method.CLINICAL_REOPTIMIZED and clinical_needles(case):
+                # the clinic's needles added one by one, as the needle-count rows of a printed plan: the same
+                # optimizer with the same starts (jointopt.dose.stage.nested_dose)
+                _, dose_report, times = nested_dose(case, layout.channels, clinical_needles(case))[-1]
             else:
                 dose_report, times = plan_dose(case, layout.channels)
     channels = tuple(plan_channel(c, min_clearance_mm=clearance_of.get(c.id),

@@ -6,6 +6,10 @@ Targets (2 cores): whole `--method rrt` solve < 20 s; median RRT time per channe
 of 2 mm / 3 deg, 24 scenarios, 200 evaluation samples) at most 3x the nominal one, measured side by side in
 this process (nominal, robust, nominal, robust ... `--robust-repeat` times; the ratio of the medians):
     python scripts/bench.py --robust --method optimized [--case cases/gyn1.yaml]
+an IC/IS solve (`--icis`: `optimized` on the clinical-like cervix phantom with four template needles,
+jointopt.testing.cervix's cervix_icis_bilateral, written to a temporary directory) < 60 s with >= 500 needle
+candidates (issue 28):
+    python scripts/bench.py --icis
 
 Single run (this tree, in this process):
     python scripts/bench.py [--method rrt] [--case cases/gyn1.yaml] [--dose]
@@ -42,7 +46,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-TARGETS = {"rrt": {"total_s": 20.0, "median_channel_s": 0.5}, "optimized": {"total_s": 180.0}, "robust_ratio": 3.0}
+TARGETS = {"rrt": {"total_s": 20.0, "median_channel_s": 0.5}, "optimized": {"total_s": 180.0}, "robust_ratio": 3.0,
+           "icis": {"total_s": 60.0, "needle_candidates": 500}}
 DRIVER = Path(__file__).resolve().with_name("_bench_driver.py")
 THREAD_VARS = ("JOINTOPT_DOSE_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                "NUMEXPR_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "BLIS_NUM_THREADS")
@@ -86,12 +91,40 @@ def single_run(args) -> int:
             print(f"target {name}: {val:.2f} <= {lim} {'ok' if val <= lim else 'MISSED'}")
     if args.robust:
         ok &= robust_ratio(args)
+    if args.icis:
+        ok &= icis_run()
     if args.dose:
         sys.path.insert(0, str(ROOT / "scripts"))
         from bench_dose import bench_dose_matrix
 
         bench_dose_matrix(quick=args.dose_quick)
     return 0 if ok else 1
+
+
+def icis_run() -> bool:
+    """`optimized` on the cervix_icis_bilateral phantom: the whole solve's time and the needle candidates."""
+    from jointopt.case import load_case
+    from jointopt.pipeline import solve
+    from jointopt.testing.cervix import write_cervix_case
+
+    with tempfile.TemporaryDirectory() as tmp:
+        case = load_case(write_cervix_case(tmp, "cervix_icis_bilateral"))
+        t0 = time.perf_counter()
+        plan, _ = solve(case, method="optimized")
+        total = time.perf_counter() - t0
+    n = plan.selection.detail.get("needle_candidates", 0)
+    print(f"case {case.name}, method optimized (IC/IS)")
+    for k, v in plan.timings_s.items():
+        print(f"{k:<18}{v:>10.2f}")
+    print(f"needles written {sum(c.kind == 'needle' for c in plan.channels)}, HR-CTV V100 "
+          f"{plan.dose.targets['hr_ctv'].V100:.1f} %")
+    ok = True
+    for name, val, good in (("total_s", total, total <= TARGETS["icis"]["total_s"]),
+                            ("needle_candidates", n, n >= TARGETS["icis"]["needle_candidates"])):
+        ok &= good
+        rel = "<=" if name == "total_s" else ">="
+        print(f"target icis {name}: {val:.2f} {rel} {TARGETS['icis'][name]} {'ok' if good else 'MISSED'}")
+    return ok
 
 
 def robust_ratio(args) -> bool:
@@ -469,6 +502,7 @@ def parse_args(argv=None):
     ap.add_argument("--dose-quick", action="store_true", help="--dose with small sizes only")
     ap.add_argument("--robust", action="store_true",
                     help="also measure a robust solve of the case against its nominal one (target: <= 3x)")
+    ap.add_argument("--icis", action="store_true", help="also time an IC/IS solve (cervix phantom, 4 needles)")
     ap.add_argument("--robust-repeat", type=int, default=2, help="--robust: solves of each, alternating")
     ap.add_argument("--against", metavar="REV", help="git revision to measure side by side with the working tree")
     ap.add_argument("--repeat", type=int, default=1, help="runs per side, alternating old, new, old, new ...")

@@ -43,6 +43,8 @@ BAD = [
     ({"channel.diameter_mm": 0}, "channel.diameter_mm"),
     ({"entry.radius_mm": 0}, "entry.radius_mm"),
     ({"dwell.step_mm": -5}, "dwell.step_mm"),
+    ({"dose": {"lp_starts": ["warm"]}}, "dose.lp_starts.0"),
+    ({"dose": {"lp_starts": []}}, "dose.lp_starts"),
     ({"channel.min_bend_radius_mm": 1.0}, "channel.min_bend_radius_mm"),
     ({"entry.normal": [0, 0, -2]}, "entry.normal: expected a unit vector"),
     ({"entry.normal": [0, 0, 0]}, "entry.normal: expected a unit vector"),

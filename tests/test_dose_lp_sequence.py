@@ -140,6 +140,24 @@ def test_more_dwell_positions_started_from_the_plan_never_lose(seed):
     assert np.all(lps.d90_gy(full, np.asarray(r.dwell_times_s)) >= lps.d90_gy(sub, np.asarray(r_sub.dwell_times_s)) * (1 - 1e-6))
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_multistart_is_the_best_of_its_starts(seed):
+    # zero alone is the LP sequence bit for bit; zero + uniform is at least as good as either, and the winner is
+    # named; a given start joins them and is never lost
+    p = _random_problem(200 + seed, 6)
+    zero = lps.solve_dose_volume_lp(p, polish=0.5)
+    uni = lps.solve_dose_volume_lp(p, polish=0.5, release_from=np.full(6, p.max_dwell_time_s))
+    only, name = lps.solve_dose_volume_multistart(p, polish=0.5)
+    assert name == "zero" and np.array_equal(only.dwell_times_s, zero.dwell_times_s)
+    both, name = lps.solve_dose_volume_multistart(p, polish=0.5, starts=("zero", "uniform"))
+    assert both.objective == max(zero.objective, uni.objective)
+    assert name == ("uniform" if uni.objective > zero.objective + 1e-9 else "zero")
+    given, name = lps.solve_dose_volume_multistart(p, polish=0.5, start=np.asarray(both.dwell_times_s))
+    assert given.objective >= both.objective - 1e-12
+    with pytest.raises(ValueError, match="starts"):
+        lps.solve_dose_volume_multistart(p, starts=("warm",))
+
+
 def test_an_infeasible_start_is_ignored():
     p = _random_problem(5, 5)
     r = lps.solve_dose_volume_lp(p, start=np.full(5, 60.0))  # everything hot: breaks the V150 cap and the OAR

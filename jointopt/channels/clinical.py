@@ -67,6 +67,11 @@ def plan_clinical(case) -> Layout:
     return Layout("clinical", tuple(c for c, _ in built), (), (), notes=tuple(n for _, n in built))
 
 
+def clinical_needles(case) -> list[int]:
+    """Indices of the clinical plan's needle channels (``kind: needle``), in the plan's order."""
+    return [k for k, c in enumerate(case.spec.clinical_plan.channels) if c.kind == "needle"]
+
+
 def clinical_times(case) -> list[np.ndarray]:
     """The clinic's dwell times per channel (s), in the order of :func:`plan_clinical`'s channels."""
     return [np.asarray(c.dwell_times_s, dtype=float) for c in case.spec.clinical_plan.channels]

@@ -74,8 +74,10 @@ def robust_rates(case, dp: DosePoints, positions_mm, directions, poses) -> tuple
                                 air_kerma_strength_U=case.dwell.air_kerma_strength_U, tissue=tissue)
 
 
-def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[DoseReport, list[np.ndarray] | None]:
-    """Optimize dwell times for ``channels`` and evaluate the dose.
+def plan_dose(case, channels, *, optimizer: str | None = None,
+              start: list[np.ndarray] | None = None) -> tuple[DoseReport, list[np.ndarray] | None]:
+    """Optimize dwell times for ``channels`` and evaluate the dose. ``start`` (dwell times per channel): one more
+    start of the LP sequence (the dose-volume optimizer's ``lp_sequence``; ignored by the others).
 
     Returns ``(dose dict for plan.json, dwell times per channel or None)``. An optimizer that fails or finds
     the model infeasible is a status in the dict (``optimizer.status``), never an exception; solver warnings
@@ -114,7 +116,9 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[DoseRepo
         scen, srates = robust_rates(case, dp, P, D, poses)
         t_scen = time.perf_counter() - t_scen
         res = optimize(dose_problem(case, structs, scenario_oar_rates=srates), "dose_volume_lp",
-                       lp_rounds=spec.lp_rounds, lp_polish=spec.lp_polish)
+                       lp_rounds=spec.lp_rounds, lp_polish=spec.lp_polish, lp_starts=tuple(spec.lp_starts),
+                       start=None if start is None else np.concatenate([np.asarray(x, float).reshape(-1)
+                                                                        for x in start]))
         pool = None
         if scen is not None and len(scen.pool) and res.dwell_times_s is not None:
             res, srates, pool = _pool_rounds(case, dp, structs, scen, srates, res, P, D, poses)
@@ -131,7 +135,7 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[DoseRepo
         sub_structs = structures(case, sub, [A[idx] for A, idx in zip(rates, kept)])
         segs = [np.arange(offsets[k], offsets[k + 1]) for k in range(len(pos)) if offsets[k + 1] > offsets[k]]
         res = optimize(dose_problem(case, sub_structs, segments=segs), "dose_volume_milp", solver="HIGHS",
-                       lp_rounds=spec.lp_rounds, lp_polish=spec.lp_polish,
+                       lp_rounds=spec.lp_rounds, lp_polish=spec.lp_polish, lp_starts=tuple(spec.lp_starts),
                        milp_options=SelectionOptions(time_limit_s=spec.time_limit_s, start_weights=weights))
         opt = {"name": "dose_volume", "method": "milp", "solver": res.solver, "status": res.status.value,
                "objective": res.objective, "bound": res.bound, "gap": res.gap, "time_s": res.solve_time_s,
@@ -144,6 +148,27 @@ def plan_dose(case, channels, *, optimizer: str | None = None) -> tuple[DoseRepo
         return parse(DoseReport, base), None
     t = np.asarray(res.dwell_times_s, dtype=float)
     return _evaluated(case, dp, rates, P, D, t, base), [t[offsets[k]:offsets[k + 1]] for k in range(len(pos))]
+
+
+def nested_dose(case, channels, needles: list[int]) -> list[tuple[tuple, DoseReport, list[np.ndarray] | None]]:
+    """The plans of ``channels`` with none, then the first one, two, ... of the channels ``needles`` (indices into
+    ``channels``, in that order; every other channel in every plan): ``[(channels, dose report, times)]`` per
+    count. Each plan's optimizer also starts from the plan before it with the new needle at zero (``start`` of
+    :func:`plan_dose`), so a needle added never lowers the objective that plan had."""
+    out = []
+    prev: dict[int, np.ndarray] | None = None
+    for k in range(len(needles) + 1):
+        drop = set(needles[k:])
+        idx = [i for i in range(len(channels)) if i not in drop]
+        chans = tuple(channels[i] for i in idx)
+        start = None
+        if prev is not None:
+            start = [prev.get(i, np.zeros(len(np.asarray(channels[i].dwell_positions_mm).reshape(-1, 3))))
+                     for i in idx]
+        report, times = plan_dose(case, chans, start=start)
+        out.append((chans, report, times))
+        prev = None if times is None else dict(zip(idx, times))
+    return out
 
 
 def given_dose(case, channels, times, *, source: str, air_kerma_strength_U: float) -> DoseReport:

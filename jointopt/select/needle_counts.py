@@ -4,7 +4,8 @@ more) is on the page.
 
 Row k is the plan's own channels (implant channels and tandem) with its first k needles, in the order column
 generation accepted them (each the one that raised the dose-volume objective most when it was added), and dwell
-times from the case's dose optimizer, evaluated like every plan (target V100 and D90, OAR D2cc, total dwell
+times from the case's dose optimizer (:func:`jointopt.dose.stage.nested_dose`: row k's optimizer also starts from
+row k - 1's plan, so a needle added never lowers the objective), evaluated like every plan (target V100 and D90, OAR D2cc, total dwell
 time). Counts above the needles placed are not planned: column generation found no further needle that raised the
 objective by ``selection.min_gain_percent``; the record says so.
 
@@ -17,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..dose.stage import plan_dose
+from ..dose.stage import nested_dose
 from ..records import ChannelKind
 from ..records.plan import NeedleCountRow, NeedleCounts
 
@@ -25,13 +26,6 @@ from ..records.plan import NeedleCountRow, NeedleCounts
 def needle_order(channels) -> list[int]:
     """Indices of the needle channels in ``channels``, in the order they were added (the layout's order)."""
     return [i for i, c in enumerate(channels) if c.kind == ChannelKind.NEEDLE]
-
-
-def without_needles(channels, keep: int) -> tuple:
-    """``channels`` with only their first ``keep`` needles."""
-    needles = needle_order(channels)
-    drop = set(needles[keep:])
-    return tuple(c for i, c in enumerate(channels) if i not in drop)
 
 
 def _row(k: int, channels, report) -> NeedleCountRow:
@@ -75,12 +69,8 @@ def needle_counts(case, channels) -> tuple[NeedleCounts, tuple, tuple]:
     ``(dose report, dwell times)`` (the dose stage's result for them: nothing is optimized twice)."""
     spec = case.spec.interstitial
     n = len(needle_order(channels))
-    rows, results = [], []
-    for k in range(n + 1):
-        chans = without_needles(channels, k)
-        report, times = plan_dose(case, chans)
-        rows.append(_row(k, chans, report))
-        results.append((chans, report, times))
+    results = nested_dose(case, channels, needle_order(channels))
+    rows = [_row(k, chans, report) for k, (chans, report, _) in enumerate(results)]
     chosen, rule = choose_count(rows, spec)
     best_v = rows[-1].v100_percent
     notes = []
@@ -96,4 +86,4 @@ def needle_counts(case, channels) -> tuple[NeedleCounts, tuple, tuple]:
     return record, chans, (report, times)
 
 
-__all__ = ["best_row", "choose_count", "needle_counts", "needle_order", "without_needles"]
+__all__ = ["best_row", "choose_count", "needle_counts", "needle_order"]

@@ -39,7 +39,9 @@ MOULD_RECESS = (5.0, 10.0)  # depth, radius (mm): the cervix sits in it
 #: the protocol: HR-CTV 7 Gy per fraction, D2cc limits per fraction (EMBRACE II-like with EBRT), V150 cap
 PRESCRIPTION_GY = 7.0
 LIMITS_GY = {"bladder": 6.0, "rectum": 4.2, "sigmoid": 4.2}
-DOSE = {"optimizer": "dose_volume", "v150_max_percent": 60}
+#: both starts of the LP sequence (``dose.lp_starts``) for every method, the clinic's re-optimized plan included:
+#: from t = 0 alone its tandem, ovoids and four needles reach HR-CTV V100 93.7 %, from both 98.6 % (issue 28)
+DOSE = {"optimizer": "dose_volume", "v150_max_percent": 60, "lp_starts": ["zero", "uniform"]}
 #: the applicator: ovoid source paths at this lateral offset, tandem and ovoid positions every dwell.step_mm
 OVOID_X_MM = 13.0
 #: the standard loading's relative weights

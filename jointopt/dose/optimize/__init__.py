@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 from ...constants import LP_SEQUENCE_ROUNDS
 from ...records import finite_or_none
 from .dose_volume import SelectionOptions, SelectionResult, optimize_dwell_times_dv
-from .lp_sequence import DVProblem, solve_dose_volume_lp
+from .lp_sequence import DVProblem, solve_dose_volume_multistart
 from .penalty_lp import LPWeights, optimize_dwell_times
 from .problem import DoseProblem, DoseStructure, DwellPlan
 
@@ -32,12 +34,15 @@ LP_SEQUENCE_NOTE = "heuristic: a feasible point of the dose-volume model (hard D
 
 def optimize(problem: DoseProblem, method: str, *, solver: str = "HIGHS", weights: LPWeights = LPWeights(),
              time_limit_s: float | None = None, lp_rounds: int = LP_SEQUENCE_ROUNDS, lp_polish: float = 0.0,
-             milp_options: SelectionOptions = SelectionOptions()) -> DwellPlan:
+             milp_options: SelectionOptions = SelectionOptions(), start: np.ndarray | None = None,
+             lp_starts: tuple[str, ...] = ("zero",)) -> DwellPlan:
     """Dwell times for ``problem`` by ``method`` (one of :data:`METHODS`).
 
     solver : "HIGHS" or "CLARABEL" (penalty LP), "HIGHS" (MILP; the LP sequence always uses scipy's HiGHS);
     weights, time_limit_s : penalty LP; lp_rounds, lp_polish : the LP sequence (also the MILP's start);
-    milp_options : the MILP (time limit, gap, ...).
+    milp_options : the MILP (time limit, gap, ...); lp_starts : the LP sequence's starts (``dose.lp_starts``);
+    start : dwell times one more start begins from (:func:`~.lp_sequence.solve_dose_volume_multistart`), e.g.
+    the plan without a needle just added.
     """
     if method == "penalty_lp":
         res = optimize_dwell_times(problem.targets + problem.oars, modulation_pairs=problem.modulation_pairs,
@@ -54,11 +59,15 @@ def optimize(problem: DoseProblem, method: str, *, solver: str = "HIGHS", weight
         if method != "dose_volume_lp":
             raise ValueError(f"robust scenarios need method 'dose_volume_lp' (the LP sequence), got {method!r}")
         dvp = dvp.with_scenarios(problem.scenario_oar_rates, problem.robust_mode, problem.robust_confidence)
-    lp = solve_dose_volume_lp(dvp, rounds=lp_rounds, polish=lp_polish)
+    lp, won = solve_dose_volume_multistart(dvp, rounds=lp_rounds, polish=lp_polish, starts=tuple(lp_starts),
+                                           start=start)
+    note = LP_SEQUENCE_NOTE
+    if len(lp_starts) > 1 or start is not None:
+        note += f"; best of the starts {', '.join((*lp_starts, *(('given',) if start is not None else ())))}: {won}"
     if method == "dose_volume_lp":
         return DwellPlan(method, "HIGHS (highspy, row generation)", lp.status, None if lp.failed else lp.dwell_times_s,
                          finite_or_none(lp.objective), time.perf_counter() - t0,
-                         lp.message if lp.failed else LP_SEQUENCE_NOTE, rounds=lp.rounds)
+                         lp.message if lp.failed else note, rounds=lp.rounds)
     res = optimize_dwell_times_dv(problem.targets, problem.oars, max_dwell_time_s=problem.max_dwell_time_s,
                                   segments=list(problem.segments) or None, v150_max_fraction=problem.v150_max_fraction,
                                   solver=solver, warm_start_dwell_times_s=lp.dwell_times_s, options=milp_options)

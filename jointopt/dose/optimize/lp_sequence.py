@@ -263,7 +263,7 @@ def _d90(dose_gy: np.ndarray, vol: np.ndarray) -> float:
 
 def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = LP_SEQUENCE_ROUNDS,
                          epsilon_time: float = DOSE_VOLUME_EPSILON_TIME, polish: float = 0.0,
-                         start: np.ndarray | None = None) -> DVLPResult:
+                         start: np.ndarray | None = None, release_from: np.ndarray | None = None) -> DVLPResult:
     """Feasible dwell times for the dose-volume model by the LP sequence described in the module docstring.
 
     Once a round has a feasible point, every later LP keeps that point's covered target points covered and each
@@ -271,7 +271,8 @@ def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = LP_SEQUENCE_ROUNDS
     target's V100 or D90 while the objective climbs. ``start`` (dwell times, e.g. a plan on a subset of these
     dwell positions with zeros elsewhere) makes the sequence begin from that plan instead of t = 0 when it
     is feasible: the result then never has a lower V100 or D90 on any target than ``start``. ``polish`` 0 = off (the dose stage passes
-    ``dose.lp_polish``)."""
+    ``dose.lp_polish``). ``release_from`` (no ``start``): the dwell times whose hottest OAR and target points the
+    first LP releases, instead of t = 0's index order (:func:`solve_dose_volume_multistart`)."""
     n = problem.n_dwells
     T = problem.max_dwell_time_s
     if n == 0:
@@ -285,7 +286,8 @@ def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = LP_SEQUENCE_ROUNDS
         if v0[2]:
             best_t, best, from_start = s0, v0, True
     # a cold start is t = 0 (see the module docstring)
-    t_ref = best_t if from_start else np.zeros(n)
+    t_ref = best_t if from_start else (np.zeros(n) if release_from is None else
+                                       np.clip(np.asarray(release_from, float).reshape(n), 0.0, T))
     duals: dict = {}
     failure: Status | None = None
     floors = _floors(problem, best_t) if from_start else None
@@ -325,6 +327,43 @@ def solve_dose_volume_lp(problem: DVProblem, *, rounds: int = LP_SEQUENCE_ROUNDS
                           f"the first hard LP failed ({failure.value}): no dose-volume solution")
     return DVLPResult(frozen(best_t), float(best[0]), frozen(best[1]), bool(best[2]), done, duals,
                       Status.FEASIBLE if best[2] else Status.INFEASIBLE)
+
+
+#: the starts of :func:`solve_dose_volume_multistart`, in order (ties go to the earlier)
+MULTISTART_STARTS = ("zero", "uniform")
+
+
+def solve_dose_volume_multistart(problem: DVProblem, *, rounds: int = LP_SEQUENCE_ROUNDS, polish: float = 0.0,
+                                 starts: tuple[str, ...] = ("zero",),
+                                 start: np.ndarray | None = None) -> tuple[DVLPResult, str]:
+    """The LP sequence from more than one start, the best kept (the highest objective; ties: the earlier start).
+    The sequence is a local method: its first LP releases the OAR and target points that are hottest at the
+    start, and at t = 0 those are the first points in index order. ``zero`` is that start; ``uniform`` releases
+    the points hottest under equal dwell times everywhere (the points nearest the sources, where a real plan is
+    hot); ``given`` is ``start`` when one is passed. Neither of the first two dominates: measured on the cervix
+    phantoms (issue 28), the clinic's tandem, ovoids and four needles reach HR-CTV V100 93.7 % from zero and
+    98.6 % from uniform, while gyn1_icis's optimized layout reaches its 100 % on both targets from zero and
+    97.2 % on one from uniform. ``starts``: which of ``zero`` and ``uniform`` (in that order; the case's
+    ``dose.lp_starts``). Returns ``(result, name of the start that won)``."""
+    n = problem.n_dwells
+    unknown = set(starts) - set(MULTISTART_STARTS)
+    if unknown or not starts:
+        raise ValueError(f"starts must be some of {MULTISTART_STARTS}, got {starts!r}")
+    runs = [(nm, kw) for nm, kw in (("zero", dict()),
+                                    ("uniform", dict(release_from=np.full(n, problem.max_dwell_time_s))))
+            if nm in starts]
+    if start is not None:
+        runs.append(("given", dict(start=start)))
+    def key(r):
+        return (not r.failed, bool(r.feasible), r.objective)
+
+    best, name = None, ""
+    for nm, kw in runs:
+        r = solve_dose_volume_lp(problem, rounds=rounds, polish=polish, **kw)
+        if best is None or key(r)[:2] > key(best)[:2] or (
+                key(r)[:2] == key(best)[:2] and r.objective > best.objective + 1e-9):
+            best, name = r, nm
+    return best, name
 
 
 def _covered(problem: DVProblem, t: np.ndarray) -> list[np.ndarray]:
