@@ -271,6 +271,9 @@ class TandemSpec(_Block):
     os_mm: Vec3 | None = None  # on the implant surface; default: where the cavity axis leaves the distal end
     direction: Vec3 | None = None  # unit vector into the uterus; default: the cavity axis (inward entry normal)
     diameter_mm: PosFloat | None = None  # the tube's; at most channel.diameter_mm (the guide is printed at that)
+    # the planner may tilt the tandem about the os by up to this (deg), in 5 deg steps, 8 azimuths per step, the
+    # pose the tandem alone covers best taken (jointopt.channels.tandem_poses); 0 = the given direction
+    max_tilt_deg: Annotated[float, Field(ge=0, le=45)] = 0.0
 
 
 class SmallestWithin(_Block):

@@ -192,6 +192,15 @@ NEEDLE_CONE_RINGS = ((1 / 3, 6), (2 / 3, 10), (1.0, 14))
 NEEDLE_RAY_STEP_MM = 1.0
 NEEDLE_TARGET_GRID_MM = 2.0
 NEEDLE_MAX_CANDIDATES = 1500
+#: column generation: rounds whose every trial worth adding was cut (its channel not found) that are followed by
+#: another round rather than ending the search (with a pool of ~1400 needles the best few may all be unreachable)
+CG_CUT_ROUNDS = 3
+#: the final needle program (jointopt.select.needle_milp): pool size beyond column generation's needles, time limit
+NEEDLE_MILP_POOL = 40
+NEEDLE_MILP_TIME_LIMIT_S = 20.0
+#: tandem pose candidates (tandem.max_tilt_deg > 0): tilts in steps of this (deg), this many azimuths per step
+TANDEM_TILT_STEP_DEG = 5.0
+TANDEM_TILT_AZIMUTHS = 8
 #: column generation: a selection objective (mean V100 on the subsample) at or above this is saturated: the
 #: subsample is doubled (up to the full grid) until it is not, so candidates can be priced
 SELECTION_SATURATED = 0.999

@@ -55,6 +55,8 @@ def test_default_pose_is_the_cavity_axis_exit(tmp_path):
     ({"length_mm": -5}, "tandem.length_mm"),
     ({"length_mm": 30, "diameter": 3}, "tandem.diameter: unknown key"),
     ({"length_mm": 30, "diameter_mm": 3}, "tandem.diameter_mm: expected at most channel.diameter_mm"),
+    ({"length_mm": 30, "max_tilt_deg": -5}, "tandem.max_tilt_deg"),
+    ({"length_mm": 30, "max_tilt_deg": 60}, "tandem.max_tilt_deg"),
 ])
 def test_bad_tandem_is_one_line_exit_2(tmp_path, tandem, msg):
     path = _with_tandem(tmp_path, tandem)
@@ -144,3 +146,45 @@ def test_without_a_tandem_nothing_changes(tmp_path):
     plan, _ = solve(load_case(path), method="rrt", dose=False)
     assert all(c.kind == "implant" for c in plan.channels)
     assert not any(n.startswith("tandem") for n in plan.notes)
+
+
+def test_tilted_directions_are_the_steps_around_the_given_one():
+    from jointopt.channels.tandem_poses import tilted_directions
+
+    d = np.array([0.0, 0.6, 0.8])
+    out = tilted_directions(d, 12.0)
+    assert len(out) == 1 + 2 * 8 and np.allclose(out[0][2], d)
+    for tilt, _, w in out:
+        assert np.isclose(np.linalg.norm(w), 1.0)
+        assert np.isclose(np.degrees(np.arccos(np.clip(w @ d, -1, 1))), tilt, atol=1e-9)
+    assert len(tilted_directions(d, 0.0)) == 1
+
+
+def test_a_tilt_allowed_takes_the_tandem_past_an_oar_on_its_axis(tmp_path):
+    """tandem.max_tilt_deg (issue 28): with an OAR on the cavity axis beyond the os, the given pose's tip lies in
+    it (no candidate); the planner takes the tilted pose the tandem alone covers best, within the tilt, and it
+    verifies. Without the tilt the given pose is planned as before (and breaks the rule)."""
+    from jointopt.channels.tandem_poses import rank_tandem_poses, tandem_pose_candidates
+
+    path = _with_tandem(tmp_path, {"length_mm": 30})
+    doc = yaml.safe_load(path.read_text())
+    top = tandem_pose(load_case(path)).exit_mm
+    blocker = phantoms.ellipsoid_mesh((4.0, 4.0, 6.0), top + np.array([0.0, 0.0, 30.0]), subdivisions=2)
+    blocker.export(path.parent / "narrow" / "blocker.stl")
+    doc["oars"].append({"name": "blocker", "mesh": "narrow/blocker.stl", "d2cc_limit_gy": 5.0})
+    doc["tandem"]["max_tilt_deg"] = 15
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    case = load_case(path)
+    env = build_environment(case, np.random.default_rng(0))
+    cands = tandem_pose_candidates(case, tandem_pose(case))
+    assert cands and all(t > 0 for t, _, _ in cands)  # the given pose's tip is in the blocker
+    ranked = rank_tandem_poses(case, env, cands, seed=0)
+    assert [r[3] for r in ranked] == sorted((r[3] for r in ranked), reverse=True)
+    chans, notes, unreached = plan_guides(case, env, seed=0)
+    assert len(chans) == 1 and not unreached
+    assert any(n.startswith("tandem pose: tilt") for n in notes), notes
+    axis = np.asarray(chans[0].axis_mm)
+    d = (axis[-1] - np.asarray(chans[0].exit_mm)) / np.linalg.norm(axis[-1] - np.asarray(chans[0].exit_mm))
+    assert np.degrees(np.arccos(d @ case.entry.inward)) <= 15 + 1e-6
+    viol, _ = verify_channels(case, list(chans))
+    assert viol == [], viol

@@ -13,7 +13,8 @@ pay.
    (:mod:`jointopt.dose.optimize.lp_sequence`); its duals price every candidate that still fits beside the
    channels placed (reduced cost x T_max per dwell); the ``selection.price_top`` best are re-solved with their
    columns added, and the best of them that lifts the objective by at least ``selection.min_gain_percent`` gets
-   an arc-RRT channel planned around the placed ones. A candidate whose channel is not found gets a no-good cut.
+   an arc-RRT channel planned around the placed ones. A candidate whose channel is not found gets a no-good cut;
+   a round whose every trial worth adding was cut is followed by another (at most ``CG_CUT_ROUNDS`` such).
    The search stops with a :class:`~jointopt.status.Status`: ``CONVERGED`` (nothing pays), ``BUDGET``
    (``max_channels`` or the entry capacity used up), ``NO_ROOM`` (no candidate fits) or ``NO_CANDIDATES``.
 4. Refinement (pipeline): CasADi/IPOPT of the channels.
@@ -32,9 +33,10 @@ from ..channels import ChannelObstacles
 from ..channels.guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide, pose_of
 from ..channels.layout import plan_layout
 from ..channels.needles import OarTrees, needle_candidates, tissue_distance_mm
+from .needle_milp import choose_needles, trial_objective
 from ..channels.problem import make_planner, plan_segment
 from ..channels.rrt import RRTOptions
-from ..constants import (OBSTACLE_SPACING_MM, PRECHECK_TIME_LIMIT_S, RNG_ADDED, RNG_PRECHECK, RNG_SELECTION_POINTS,
+from ..constants import (CG_CUT_ROUNDS, OBSTACLE_SPACING_MM, PRECHECK_TIME_LIMIT_S, RNG_ADDED, RNG_PRECHECK, RNG_SELECTION_POINTS,
                          RNG_SUPERSET, SELECTION_SATURATED)
 from ..dose.optimize.lp_sequence import DVProblem, reduced_costs, solve_dose_volume_lp
 from ..dose.points import dose_points, subsample
@@ -153,7 +155,8 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
     t1 = time.perf_counter()
     record["objective_start"] = lp.objective
     record["v100_start"] = [float(x) for x in lp.v100_fraction]
-    for it in range(sel.max_channels + max_needles):
+    cut_rounds = 0
+    for it in range(sel.max_channels + max_needles + CG_CUT_ROUNDS):
         room = {"segment": n_implant < sel.max_channels, "needle": n_needles < max_needles}
         if len(channels) >= cap or not any(room.values()):
             status = Status.BUDGET
@@ -201,6 +204,9 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
         if accepted is None:
             entry["accepted"] = None
             record["iterations"].append(entry)
+            if entry["no_good_cuts"] and cut_rounds < CG_CUT_ROUNDS:
+                cut_rounds += 1  # every trial worth adding was cut: the next best are priced again without them
+                continue
             break
         i, prob, lp, res = accepted
         channels.append(res.channel)
@@ -220,12 +226,78 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
         if progress:
             progress(it, entry)
     timings["column_generation"] = time.perf_counter() - t1
+    if max_needles and smp.scen is None and any(c.kind == "needle" for c in pool):
+        # (robust plans keep column generation's needles: the program is nominal)
+        t1 = time.perf_counter()
+        channels, record["needle_program"] = _needle_program(case, env, smp, pool, cand_cols, split, channels,
+                                                             max_needles, opts, seed, dspec.lp_rounds)
+        n_needles = sum(c.kind == ChannelKind.NEEDLE for c in channels)
+        timings["needle_program"] = time.perf_counter() - t1
+        prog = record["needle_program"]
+        log.append(f"needle program: {prog.get('kept', prog.get('status'))}; pool {prog.get('pool_size', 0)}, "
+                   f"chosen {prog.get('chosen')}, gap {prog.get('gap')}")
     record.update({"status": status.value, "objective": lp.objective, "v100": [float(x) for x in lp.v100_fraction],
                    "added_segments": [int(s.id) for s in added], "added_needles": n_needles,
                    "time_s": time.perf_counter() - t0})
     layout = Layout("optimized", tuple(channels), base.unreached, tuple(base.segments) + tuple(added),
                     tuple(results), notes=tuple(log))
     return layout, record
+
+
+def _needle_program(case, env, smp, pool, cand_cols, split, channels, budget: int, opts, seed: int, lp_rounds: int):
+    """Column generation's needles chosen again by one integer program over a priced pool
+    (:mod:`jointopt.select.needle_milp`); the program's set replaces them when the LP sequence on the subsample
+    says it is better and every one of its guides is planned. Returns ``(channels, record)``."""
+    base = [c for c in channels if c.kind != ChannelKind.NEEDLE]
+    mine = [c for c in channels if c.kind == ChannelKind.NEEDLE]
+    placed = ChannelObstacles(spacing_mm=OBSTACLE_SPACING_MM)
+    for c in base:
+        placed.add_polyline(c.axis_mm)
+    poses = [pose_of(c) for c in base if c.kind != ChannelKind.IMPLANT]
+    key = {(tuple(np.round(pool[i].pose.exit_mm, 9)), tuple(np.round(pool[i].pose.direction, 9))): i
+           for i, c in enumerate(pool) if c.kind == "needle"}
+    keep_pool = [key.get((tuple(np.round(pose_of(c).exit_mm, 9)), tuple(np.round(pose_of(c).direction, 9))))
+                 for c in mine]
+    if any(k is None for k in keep_pool):
+        return channels, {"status": "skipped: a placed needle is not a candidate"}
+    fit = [i for i, c in enumerate(pool) if c.kind == "needle" and (i in keep_pool or c.fits(placed, poses, case))]
+    sub = [pool[i] for i in fit]
+    sub_cols = [cand_cols[i] for i in fit]
+    keep = [fit.index(i) for i in keep_pool]
+    prob_base = smp.problem(smp.columns(base))
+    lp_base = solve_dose_volume_lp(prob_base, rounds=lp_rounds)
+    obj_cg, p_cg = trial_objective(prob_base, split, sub_cols, keep, lp_rounds)
+    t_ref = np.asarray(solve_dose_volume_lp(p_cg, rounds=lp_rounds).dwell_times_s)
+    chosen, rec = choose_needles(case, prob_base, lp_base, sub, sub_cols, split, keep=keep, budget=budget,
+                                 t_ref=t_ref)
+    rec["objective_column_generation"] = obj_cg
+    if chosen is None or set(chosen) == set(keep):
+        rec["kept"] = "column generation's needles" + ("" if chosen is None else " (the program chose them too)")
+        return channels, rec
+    obj_new, _ = trial_objective(prob_base, split, sub_cols, chosen, lp_rounds)
+    rec["objective_program"] = obj_new
+    if obj_new <= obj_cg + 1e-9:
+        rec["kept"] = "column generation's needles (the program's set is not better on the LP sequence)"
+        return channels, rec
+    planned, ids = [], []
+    next_id = max(c.id for c in channels) + 1
+    for i in chosen:
+        res = sub[i].plan(case, env, placed, opts, seed, next_id)
+        if res.status.solved:
+            planned.append(res.channel)
+            ids.append(i)
+            placed.add_polyline(res.channel.axis_mm)
+            next_id += 1
+    if ids != chosen:
+        rec["not_planned"] = [sub[i].label for i in chosen if i not in ids]
+        obj_new, _ = trial_objective(prob_base, split, sub_cols, ids, lp_rounds)
+        rec["objective_program_planned"] = obj_new
+        if obj_new <= obj_cg + 1e-9:
+            rec["kept"] = "column generation's needles (the program's planned set is not better)"
+            return channels, rec
+    rec["kept"] = "the program's needles"
+    rec["replaced"] = [sub[i].label for i in keep]
+    return list(base) + planned, rec
 
 
 def _plan_added(case, env, placed, opts, segment, seed: int, channel_id: int):

@@ -44,6 +44,10 @@ LIMITS_GY = {"bladder": 6.0, "rectum": 4.2, "sigmoid": 4.2}
 DOSE = {"optimizer": "dose_volume", "v150_max_percent": 60, "lp_starts": ["zero", "uniform"]}
 #: the applicator: ovoid source paths at this lateral offset, tandem and ovoid positions every dwell.step_mm
 OVOID_X_MM = 13.0
+#: the printed mould may tilt its tandem about the os by up to this (``tandem.max_tilt_deg``; the clinic's
+#: applicator, the clinical_plan, keeps its straight tandem along the axis): what a custom mould can do that a
+#: standard applicator cannot (tandems come straight or with 15-45 deg bends)
+TANDEM_MAX_TILT_DEG = 15.0
 #: the standard loading's relative weights
 WEIGHTS = {"tandem": 1.0, "ovoid": 0.6, "needle": 0.4}
 
@@ -234,7 +238,7 @@ def write_cervix_case(out_dir: str | pathlib.Path, name: str = "cervix_icis_bila
         "targets": [{"name": "hr_ctv", "mesh": f"{name}/hr_ctv.stl", "prescription_gy": PRESCRIPTION_GY}],
         "oars": [{"name": k, "mesh": f"{name}/{k}.stl", "d2cc_limit_gy": lim} for k, lim in LIMITS_GY.items()],
         "channel": dict(_CHANNEL), "dwell": dict(_DWELL), "planner": dict(_PLANNER), "dose": dict(DOSE),
-        "tandem": {"length_mm": tandem_len},
+        "tandem": {"length_mm": tandem_len, "max_tilt_deg": TANDEM_MAX_TILT_DEG},
         "clinical_plan": {
             "source": _DWELL["source"], "source_description": "phantom: the case's source",
             "air_kerma_strength_U": float(_DWELL["air_kerma_strength_U"]),
