@@ -33,7 +33,7 @@ from ..channels import ChannelObstacles
 from ..channels.guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide, pose_of
 from ..channels.layout import plan_layout
 from ..channels.needles import OarTrees, needle_candidates, tissue_distance_mm
-from .needle_milp import choose_needles, trial_objective
+from .needle_milp import choose_needles, times_for, trial_objective
 from ..channels.problem import make_planner, plan_segment
 from ..channels.rrt import RRTOptions
 from ..constants import (CG_CUT_ROUNDS, OBSTACLE_SPACING_MM, PRECHECK_TIME_LIMIT_S, RNG_ADDED, RNG_PRECHECK, RNG_SELECTION_POINTS,
@@ -266,15 +266,24 @@ def _needle_program(case, env, smp, pool, cand_cols, split, channels, budget: in
     keep = [fit.index(i) for i in keep_pool]
     prob_base = smp.problem(smp.columns(base))
     lp_base = solve_dose_volume_lp(prob_base, rounds=lp_rounds)
-    obj_cg, p_cg = trial_objective(prob_base, split, sub_cols, keep, lp_rounds)
-    t_ref = np.asarray(solve_dose_volume_lp(p_cg, rounds=lp_rounds).dwell_times_s)
+    p_cg = prob_base  # column generation's needles on the plan without them, in that order
+    if keep:
+        cols = [split(sub_cols[i]) for i in keep]
+        p_cg = prob_base.with_columns([np.hstack([c[0][k] for c in cols]) for k in range(len(prob_base.target_rates))],
+                                      [np.hstack([c[1][k] for c in cols]) for k in range(len(prob_base.oar_rates))])
+    r_cg = solve_dose_volume_lp(p_cg, rounds=lp_rounds)
+    obj_cg, t_ref = r_cg.objective, np.asarray(r_cg.dwell_times_s)
     chosen, rec = choose_needles(case, prob_base, lp_base, sub, sub_cols, split, keep=keep, budget=budget,
                                  t_ref=t_ref)
     rec["objective_column_generation"] = obj_cg
+    t_prog = rec.pop("program_times_s", None)
     if chosen is None or set(chosen) == set(keep):
         rec["kept"] = "column generation's needles" + ("" if chosen is None else " (the program chose them too)")
         return channels, rec
-    obj_new, _ = trial_objective(prob_base, split, sub_cols, chosen, lp_rounds)
+    sizes = {i: len(c.positions_mm) for i, c in enumerate(sub)}
+    nb = prob_base.n_dwells
+    starts = (t_prog, times_for(nb, sizes, t_ref, keep, chosen))
+    obj_new, _ = trial_objective(prob_base, split, sub_cols, chosen, lp_rounds, starts)
     rec["objective_program"] = obj_new
     if obj_new <= obj_cg + 1e-9:
         rec["kept"] = "column generation's needles (the program's set is not better on the LP sequence)"
@@ -290,7 +299,8 @@ def _needle_program(case, env, smp, pool, cand_cols, split, channels, budget: in
             next_id += 1
     if ids != chosen:
         rec["not_planned"] = [sub[i].label for i in chosen if i not in ids]
-        obj_new, _ = trial_objective(prob_base, split, sub_cols, ids, lp_rounds)
+        obj_new, _ = trial_objective(prob_base, split, sub_cols, ids, lp_rounds,
+                                     (times_for(nb, sizes, t_ref, keep, ids),))
         rec["objective_program_planned"] = obj_new
         if obj_new <= obj_cg + 1e-9:
             rec["kept"] = "column generation's needles (the program's planned set is not better)"

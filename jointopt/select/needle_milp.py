@@ -14,8 +14,8 @@ set. Once it has stopped, this program chooses the needles again, all at once, f
    D2cc limit and every target point at most 1.5 p except the points the final LP of column generation released
    (its hottest 2 cm^3 per OAR, its hottest V150 share per target). HiGHS branch and bound, within
    ``NEEDLE_MILP_TIME_LIMIT_S``; its status, objective, bound and gap are recorded;
-3. the program's set is kept only if the LP sequence on it (same starts as column generation's trials) beats
-   column generation's set on the subsample, and every chosen needle's guide is planned around the implant's
+3. the program's set is kept only if the LP sequence on it (from t = 0, from the program's own dwell times and
+   from column generation's plan with zeros at the new needles) beats column generation's set on the subsample, and every chosen needle's guide is planned around the implant's
    channels (a needle whose guide is not found is left out, and the set is then compared again).
 
 The released sets come from the plan before the choice, so the program is a model of the dose-volume problem,
@@ -171,10 +171,12 @@ def choose_needles(case, prob_base, lp_base, pool, pool_cols, split, *, keep: li
                    "gap": None if getattr(res, "mip_gap", None) is None else float(res.mip_gap),
                    "chosen": [pool[chosen_pool[q]].label for q in np.flatnonzero(y)],
                    "column_generation": [pool[i].label for i in keep]})
-    # most dwell time first (the order of the needle-count rows)
+    # most dwell time first (the order of the needle-count rows); the program's times as a start for the trial
     used = [(float(res.x[pos_of[chosen_pool[q]][0]:pos_of[chosen_pool[q]][1]].sum()), q) for q in np.flatnonzero(y)]
     used.sort(key=lambda u: (-u[0], u[1]))
-    return [chosen_pool[q] for _, q in used], record
+    chosen = [chosen_pool[q] for _, q in used]
+    record["program_times_s"] = np.concatenate([res.x[:nb]] + [res.x[pos_of[i][0]:pos_of[i][1]] for i in chosen])
+    return chosen, record
 
 
 def _row_block(A, n_t: int, nvar: int, s_off: int | None = None, m: int | None = None, coef: float = 0.0):
@@ -189,9 +191,10 @@ def _row_block(A, n_t: int, nvar: int, s_off: int | None = None, m: int | None =
     return sp.hstack(parts, format="csr")
 
 
-def trial_objective(prob_base, split, pool_cols, idx, lp_rounds: int) -> tuple[float, object]:
+def trial_objective(prob_base, split, pool_cols, idx, lp_rounds: int, starts=()) -> tuple[float, object]:
     """The LP sequence on the subsample with the needles ``idx`` (pool indices) added to the plan without
-    needles: ``(objective, problem)``."""
+    needles, from t = 0 and from each of ``starts`` (dwell times over the base columns then ``idx``'s; an
+    infeasible one is ignored by the sequence), the best: ``(objective, problem)``."""
     if not idx:
         r = solve_dose_volume_lp(prob_base, rounds=lp_rounds)
         return r.objective, prob_base
@@ -199,7 +202,20 @@ def trial_objective(prob_base, split, pool_cols, idx, lp_rounds: int) -> tuple[f
     tg = [np.hstack([c[0][k] for c in cols]) for k in range(len(prob_base.target_rates))]
     og = [np.hstack([c[1][k] for c in cols]) for k in range(len(prob_base.oar_rates))]
     p = prob_base.with_columns(tg, og)
-    return solve_dose_volume_lp(p, rounds=lp_rounds).objective, p
+    return max(solve_dose_volume_lp(p, rounds=lp_rounds, start=s0).objective for s0 in (None, *starts)), p
 
 
-__all__ = ["choose_needles", "conflicts", "trial_objective"]
+def times_for(nb: int, sizes: dict, t_from: np.ndarray, order_from: list, order_to: list) -> np.ndarray:
+    """Dwell times over the base columns then ``order_to``'s needles, taken from ``t_from`` (base then
+    ``order_from``'s); a needle not in ``order_from`` gets zeros. ``sizes``: dwell count per pool index."""
+    at, off = {}, nb
+    for i in order_from:
+        at[i] = off
+        off += sizes[i]
+    parts = [np.asarray(t_from[:nb], float)]
+    for i in order_to:
+        parts.append(np.asarray(t_from[at[i]:at[i] + sizes[i]], float) if i in at else np.zeros(sizes[i]))
+    return np.concatenate(parts)
+
+
+__all__ = ["choose_needles", "conflicts", "times_for", "trial_objective"]
