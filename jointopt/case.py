@@ -205,6 +205,10 @@ class SelectionSpec(_Block):
     max_iterations: Annotated[int, Field(gt=0)] = 4  # joint loop: MILP -> channels -> no-good cuts
     precheck_iterations: Annotated[int, Field(gt=0)] = 400  # quick obstacle-free RRT: reachable at all?
     refine: bool = True  # CasADi refinement of all channels (joint, sequential fallback)
+    # the final needle program (jointopt.select.needle_milp): column generation's needles chosen again by one MILP
+    # over a priced pool; off by default (measured on the cervix phantoms: it chose column generation's set or a
+    # set the LP sequence scored lower, at 10-40 s per IC/IS plan)
+    needle_program: bool = False
 
     @field_validator("strategy")
     @classmethod

@@ -196,8 +196,9 @@ NEEDLE_MAX_CANDIDATES = 1500
 #: another round rather than ending the search (with a pool of ~1400 needles the best few may all be unreachable)
 CG_CUT_ROUNDS = 3
 #: the final needle program (jointopt.select.needle_milp): pool size beyond column generation's needles, time limit
-NEEDLE_MILP_POOL = 40
-NEEDLE_MILP_TIME_LIMIT_S = 10.0
+NEEDLE_MILP_POOL = 24
+NEEDLE_MILP_NODE_LIMIT = 20  # branch-and-bound nodes: deterministic, unlike a time limit
+NEEDLE_MILP_TIME_LIMIT_S = 60.0  # a safety only
 #: tandem pose candidates (tandem.max_tilt_deg > 0): tilts in steps of this (deg), this many azimuths per step
 TANDEM_TILT_STEP_DEG = 5.0
 TANDEM_TILT_AZIMUTHS = 8

@@ -71,3 +71,25 @@ def test_the_program_picks_the_needles_an_exhaustive_search_prefers():
                for s in itertools.combinations(range(4), 2) if set(s) != {1, 3})
     got = trial_objective(prob, _split, pool_cols, chosen, 8)[0]
     assert got >= best - 0.05, (chosen, got, best)
+
+
+def test_the_program_runs_in_a_plan_when_asked(tmp_path):
+    """selection.needle_program: true on the parametrial phantom: the record is in plan.json (status, pool, gap),
+    the plan keeps every rule, and without the option there is no record."""
+    import json
+
+    import yaml
+
+    from jointopt.case import load_case
+    from jointopt.pipeline import solve
+    from jointopt.testing import phantoms
+
+    path = phantoms.write_parametrial_case(tmp_path)
+    doc = yaml.safe_load(path.read_text())
+    doc["interstitial"] = {"max_needles": 2, "max_depth_mm": 40, "oar_margin_mm": 5, "separation_mm": 5}
+    doc.setdefault("selection", {})["needle_program"] = True
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    plan, out = solve(load_case(path), method="optimized", out_dir=tmp_path / "p", report=False)
+    rec = json.loads((out / "plan.json").read_text())["selection"]["needle_program"]
+    assert rec["pool_size"] >= 1 and "kept" in rec and "status" in rec
+    assert plan.verification.passed

@@ -226,7 +226,7 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
         if progress:
             progress(it, entry)
     timings["column_generation"] = time.perf_counter() - t1
-    if max_needles and smp.scen is None and any(c.kind == "needle" for c in pool):
+    if sel.needle_program and max_needles and smp.scen is None and any(c.kind == "needle" for c in pool):
         # (robust plans keep column generation's needles: the program is nominal)
         t1 = time.perf_counter()
         channels, record["needle_program"] = _needle_program(case, env, smp, pool, cand_cols, split, channels,

@@ -13,7 +13,9 @@ set. Once it has stopped, this program chooses the needles again, all at once, f
    sequence (maximize the weighted sum of ``min(1, d / p)`` over the target points), every OAR point at most its
    D2cc limit and every target point at most 1.5 p except the points the final LP of column generation released
    (its hottest 2 cm^3 per OAR, its hottest V150 share per target). HiGHS branch and bound, within
-   ``NEEDLE_MILP_TIME_LIMIT_S``; its status, objective, bound and gap are recorded;
+   ``NEEDLE_MILP_NODE_LIMIT`` nodes (a work limit, so the same case gives the same choice on any machine; the
+   time limit ``NEEDLE_MILP_TIME_LIMIT_S`` is only a safety, and the record says when it was hit); its status,
+   objective, bound and gap are recorded;
 3. the program's set is kept only if the LP sequence on it (from t = 0, from the program's own dwell times and
    from column generation's plan with zeros at the new needles) beats column generation's set on the subsample, and every chosen needle's guide is planned around the implant's
    channels (a needle whose guide is not found is left out, and the set is then compared again).
@@ -29,7 +31,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.optimize import Bounds, LinearConstraint, milp
 
-from ..constants import NEEDLE_MILP_POOL, NEEDLE_MILP_TIME_LIMIT_S
+from ..constants import NEEDLE_MILP_NODE_LIMIT, NEEDLE_MILP_POOL, NEEDLE_MILP_TIME_LIMIT_S
 from ..dose.optimize.lp_sequence import _hot_release, reduced_costs, solve_dose_volume_lp
 from ..geometry import segment_segment_distance
 
@@ -159,7 +161,8 @@ def choose_needles(case, prob_base, lp_base, pool, pool_cols, split, *, keep: li
     integrality = np.concatenate([np.zeros(n_t + m_s), np.ones(K)])
     res = milp(cost, constraints=LinearConstraint(M, np.concatenate(lo), np.concatenate(hi)),
                bounds=Bounds(lb, ub), integrality=integrality,
-               options={"time_limit": NEEDLE_MILP_TIME_LIMIT_S, "disp": False})
+               options={"node_limit": NEEDLE_MILP_NODE_LIMIT, "time_limit": NEEDLE_MILP_TIME_LIMIT_S,
+                        "disp": False})
     record.update({"conflicts": len(pairs), "rows": int(M.shape[0]), "time_s": time.perf_counter() - t0,
                    "status": str(res.message).split("\n")[0][:120], "success": bool(res.success)})
     if res.x is None:
