@@ -41,7 +41,7 @@ from .channels.environment import Environment
 from .parallel import Background
 from .protocol.totals import protocol_totals
 from .verifier import check_plan_geometry
-from .channels.guides import plan_guides
+from .channels.tandem_poses import plan_guides
 from .channels.layout import plan_layout
 from .channels.baselines import plan_linear, plan_ring
 from .channels.clinical import clinical_needles, clinical_times, delivered_source, plan_clinical

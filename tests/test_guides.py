@@ -13,7 +13,8 @@ import yaml
 
 from jointopt.case import load_case
 from jointopt.channels import build_environment
-from jointopt.channels.guides import plan_guides, tandem_pose
+from jointopt.channels.guides import tandem_pose
+from jointopt.channels.tandem_poses import plan_guides
 from jointopt.evaluate import verify_channels
 from jointopt.pipeline import solve
 from jointopt.status import CaseError

@@ -169,36 +169,3 @@ def _as_guide(ch: Channel, pose: GuidePose, lead_mm: float) -> Channel:
                    ch.origin, kind=pose.kind, exit_mm=frozen(pose.exit_mm), lead_mm=float(lead_mm))
 
 
-def plan_guides(case, env: Environment, *, seed: int) -> tuple[tuple[Channel, ...], tuple[str, ...],
-                                                               tuple[tuple[str, str], ...]]:
-    """The case's guides (today the tandem), planned before the implant's channels, each around the ones before
-    it. Returns ``(channels, notes, unreached)``: unreached as ``(guide name, "<status>: <reason>")``."""
-    from .tandem_poses import rank_tandem_poses, tandem_pose_candidates
-
-    base = tandem_pose(case)
-    placed = ChannelObstacles()
-    channels: list[Channel] = []
-    notes: list[str] = []
-    unreached: list[tuple[str, str]] = []
-    if base is None:
-        return (), (), ()
-    ranked = rank_tandem_poses(case, env, tandem_pose_candidates(case, base), seed=seed)
-    for k, (tilt, az, pose, score) in enumerate(ranked):
-        res, lead = plan_guide(case, env, placed, pose, channel_id=len(channels), seed=seed)
-        if not res.status.solved and k + 1 < len(ranked):
-            continue  # the next best pose
-        if len(ranked) > 1 and res.status.solved:
-            given = next((r[3] for r in ranked if r[0] == 0.0), float("nan"))
-            notes.append(f"tandem pose: tilt {tilt:g} deg (azimuth {az:g} deg), {pose.length_mm:g} mm: the tandem "
-                         f"alone {100 * score:.1f} % mean target V100 on the selection's points (the given pose "
-                         f"{100 * given:.1f} %; {len(ranked)} poses within tandem.max_tilt_deg, {k} not planned)")
-        if res.status.solved:
-            channels.append(res.channel)
-            placed.add_polyline(res.channel.axis_mm)
-            notes.append(f"{pose.kind}: exit at {np.round(pose.exit_mm, 2).tolist()} mm, {pose.length_mm:g} mm in "
-                         f"tissue, lead {lead:g} mm, {len(res.channel.dwell_positions_mm)} dwell positions "
-                         f"({res.reason})")
-        else:
-            unreached.append((pose.kind, f"{res.status.value}: {res.reason}"))
-        break
-    return tuple(channels), tuple(notes), tuple(unreached)

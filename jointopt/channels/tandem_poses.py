@@ -1,4 +1,4 @@
-"""The tandem's pose as candidates (issue 28, part 1; case ``tandem.max_tilt_deg``, default 0 = the given pose).
+"""The guides planned before the implant's channels (:func:`plan_guides`), and the tandem's pose as candidates (issue 28, part 1; case ``tandem.max_tilt_deg``, default 0 = the given pose).
 
 With a tilt allowed, the candidates are the given direction and directions tilted about the os by
 ``TANDEM_TILT_STEP_DEG`` steps up to ``max_tilt_deg``, ``TANDEM_TILT_AZIMUTHS`` around it per step, each of the
@@ -16,7 +16,10 @@ import numpy as np
 
 from ..constants import RNG_SELECTION_POINTS, TANDEM_TILT_AZIMUTHS, TANDEM_TILT_STEP_DEG
 from ..geometry import frozen, perpendicular
-from .guides import GuidePose, guide_dwell_positions, lead_length_mm
+from ..records import Channel
+from .guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide, tandem_pose
+from .environment import Environment
+from .validity import ChannelObstacles
 from .needles import OarTrees, tissue_points
 
 
@@ -76,8 +79,6 @@ def rank_tandem_poses(case, env, candidates, *, seed: int) -> list[tuple[float, 
 
     sel, dspec = case.spec.selection, case.spec.dose
     dp, _ = subsample(dose_points(case), sel.max_points, np.random.default_rng([seed, RNG_SELECTION_POINTS]))
-    from .validity import ChannelObstacles
-
     wall = env.checker(ChannelObstacles(), case.planner.check_spacing_mm).wall_requirement_mm
     scored = []
     for t, a, pose in candidates:
@@ -99,4 +100,37 @@ def rank_tandem_poses(case, env, candidates, *, seed: int) -> list[tuple[float, 
     return [scored[i] for i in order]
 
 
-__all__ = ["rank_tandem_poses", "tandem_pose_candidates", "tilted_directions"]
+def plan_guides(case, env: Environment, *, seed: int) -> tuple[tuple[Channel, ...], tuple[str, ...],
+                                                               tuple[tuple[str, str], ...]]:
+    """The case's guides (today the tandem), planned before the implant's channels, each around the ones before
+    it. Returns ``(channels, notes, unreached)``: unreached as ``(guide name, "<status>: <reason>")``."""
+    base = tandem_pose(case)
+    placed = ChannelObstacles()
+    channels: list[Channel] = []
+    notes: list[str] = []
+    unreached: list[tuple[str, str]] = []
+    if base is None:
+        return (), (), ()
+    ranked = rank_tandem_poses(case, env, tandem_pose_candidates(case, base), seed=seed)
+    for k, (tilt, az, pose, score) in enumerate(ranked):
+        res, lead = plan_guide(case, env, placed, pose, channel_id=len(channels), seed=seed)
+        if not res.status.solved and k + 1 < len(ranked):
+            continue  # the next best pose
+        if len(ranked) > 1 and res.status.solved:
+            given = next((r[3] for r in ranked if r[0] == 0.0), float("nan"))
+            notes.append(f"tandem pose: tilt {tilt:g} deg (azimuth {az:g} deg), {pose.length_mm:g} mm: the tandem "
+                         f"alone {100 * score:.1f} % mean target V100 on the selection's points (the given pose "
+                         f"{100 * given:.1f} %; {len(ranked)} poses within tandem.max_tilt_deg, {k} not planned)")
+        if res.status.solved:
+            channels.append(res.channel)
+            placed.add_polyline(res.channel.axis_mm)
+            notes.append(f"{pose.kind}: exit at {np.round(pose.exit_mm, 2).tolist()} mm, {pose.length_mm:g} mm in "
+                         f"tissue, lead {lead:g} mm, {len(res.channel.dwell_positions_mm)} dwell positions "
+                         f"({res.reason})")
+        else:
+            unreached.append((pose.kind, f"{res.status.value}: {res.reason}"))
+        break
+    return tuple(channels), tuple(notes), tuple(unreached)
+
+
+__all__ = ["plan_guides", "rank_tandem_poses", "tandem_pose_candidates", "tilted_directions"]
