@@ -192,8 +192,8 @@ NEEDLE_CONE_RINGS = ((1 / 3, 6), (2 / 3, 10), (1.0, 14))
 NEEDLE_RAY_STEP_MM = 1.0
 NEEDLE_TARGET_GRID_MM = 2.0
 NEEDLE_MAX_CANDIDATES = 1500
-#: column generation: rounds whose every trial worth adding was cut (its channel not found) that are followed by
-#: another round rather than ending the search (with a pool of ~1400 needles the best few may all be unreachable)
+#: column generation: rounds whose every trial worth adding was a needle that was cut (its guide not found) that are
+#: followed by another round rather than ending the search (with ~1400 needles the best few may all be unreachable)
 CG_CUT_ROUNDS = 3
 #: the final needle program (jointopt.select.needle_milp): pool size beyond column generation's needles, time limit
 NEEDLE_MILP_POOL = 24

@@ -14,7 +14,10 @@ pay.
    channels placed (reduced cost x T_max per dwell); the ``selection.price_top`` best are re-solved with their
    columns added, and the best of them that lifts the objective by at least ``selection.min_gain_percent`` gets
    an arc-RRT channel planned around the placed ones. A candidate whose channel is not found gets a no-good cut;
-   a round whose every trial worth adding was cut is followed by another (at most ``CG_CUT_ROUNDS`` such).
+   a round whose every trial worth adding was a needle that was cut is followed by another (at most
+   ``CG_CUT_ROUNDS`` such; the pool of ~1400 needles holds near-duplicates that fail together). After cut
+   segments the search still stops: on corpus anatomy_16_rs going on added two implant channels that gained 1.8
+   points on the subsample and cost 8.3 points of HR-CTV V100 on the full grid (the LP sequence is local).
    The search stops with a :class:`~jointopt.status.Status`: ``CONVERGED`` (nothing pays), ``BUDGET``
    (``max_channels`` or the entry capacity used up), ``NO_ROOM`` (no candidate fits) or ``NO_CANDIDATES``.
 4. Refinement (pipeline): CasADi/IPOPT of the channels.
@@ -204,8 +207,9 @@ def plan_column_generation(case, env, base_candidates, *, seed: int, fixed=(), p
         if accepted is None:
             entry["accepted"] = None
             record["iterations"].append(entry)
-            if entry["no_good_cuts"] and cut_rounds < CG_CUT_ROUNDS:
-                cut_rounds += 1  # every trial worth adding was cut: the next best are priced again without them
+            if entry["no_good_cuts"] and cut_rounds < CG_CUT_ROUNDS and all(
+                    str(c).startswith("n") for c in entry["no_good_cuts"]):
+                cut_rounds += 1  # every trial worth adding was a needle cut: the next best are priced without them
                 continue
             break
         i, prob, lp, res = accepted
