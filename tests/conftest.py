@@ -169,7 +169,8 @@ SLOW_MODULES_S = {"test_needles": 67, "test_clinical_dicom": 61, "test_dicom_imp
                   "test_bench_script": 28, "test_refine_parallel": 21, "test_dicom_cli": 18, "test_slicer": 18,
                   "test_verify": 16, "test_select": 16, "test_printable": 14, "test_robustness": 13,
                   "test_report_html": 12, "test_tg43_independent": 11, "test_phantoms": 10, "test_guides": 8,
-                  "test_robust_plan": 45, "test_clinical_plan": 30, "test_cervix_phantoms": 15}
+                  "test_robust_plan": 45, "test_clinical_plan": 30, "test_cervix_phantoms": 15,
+                  "test_verifier_independent": 30}
 
 
 def pytest_configure(config):

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import itertools
 
+import pytest
+
 import numpy as np
 
 from jointopt.channels.guides import GuidePose
@@ -73,6 +75,7 @@ def test_the_program_picks_the_needles_an_exhaustive_search_prefers():
     assert got >= best - 0.05, (chosen, got, best)
 
 
+@pytest.mark.own_group(seconds=19)
 def test_the_program_runs_in_a_plan_when_asked(tmp_path):
     """selection.needle_program: true on the parametrial phantom: the record is in plan.json (status, pool, gap),
     the plan keeps every rule, and without the option there is no record."""

@@ -301,6 +301,7 @@ def test_clear_of_is_the_exact_distance_test(tmp_path):
             assert got.any() and (~got).any()
 
 
+@pytest.mark.own_group(seconds=10)  # (no module fixture shared)
 def test_candidates_at_clinical_scale_on_a_cervix_phantom(tmp_path):
     """Issue 28: >= 500 candidates from a surface grid of exits, every one within the exit cone of its exit's
     outward normal, within max_depth_mm, and keeping every tissue rule (the OAR margin, the separation from the

@@ -277,6 +277,7 @@ def test_agreement_gyn1_rrt(gyn1_rrt):
 
 
 @pytest.mark.slow
+@pytest.mark.own_group(seconds=62)  # (its own solve of gyn1_icis: no module fixture shared)
 def test_agreement_gyn1_icis_optimized():
     from jointopt.commands.solve import solve
 
