@@ -245,20 +245,7 @@ def needle_candidates(case, *, tandem: GuidePose | None = None, trees: OarTrees 
     return [GuidePose(KIND_NEEDLE, frozen(exits[ray_e[i]]), frozen(ray_d[i]), float(length[i])) for i in idx]
 
 
-def _length_through(target: trimesh.Trimesh, p: np.ndarray, d: np.ndarray, max_depth_mm: float) -> float | None:
-    """The tissue length that crosses the target along the ray: its far side plus the tip-to-first-dwell
-    distance, capped at ``max_depth_mm``; None when the ray misses the target within reach."""
-    locs, _, _ = target.ray.intersects_location(p[None], d[None], multiple_hits=True)
-    if len(locs) == 0:
-        return None
-    t = (locs - p) @ d
-    t = t[t > 0]
-    if len(t) == 0 or t.min() >= max_depth_mm:
-        return None
-    return float(min(max_depth_mm, t.max() + TIP_TO_FIRST_DWELL_MM))
-
-
-def _reenters(inside: "igl.FastWindingNumberBVH", pose: GuidePose) -> bool:
+def reenters(inside: "igl.FastWindingNumberBVH", pose: GuidePose) -> bool:
     """Whether the tissue part passes back through the implant (``inside``: the implant's winding-number
     hierarchy, built once per case)."""
     pts = tissue_points(pose)[1:]

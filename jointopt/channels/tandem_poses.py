@@ -20,7 +20,7 @@ from ..records import Channel
 from .guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide, tandem_pose
 from .environment import Environment
 from .validity import ChannelObstacles
-from .needles import OarTrees, tissue_points
+from .needles import OarTrees, reenters
 
 
 def tilted_directions(direction: np.ndarray, max_tilt_deg: float) -> list[tuple[float, float, np.ndarray]]:
@@ -60,9 +60,7 @@ def _valid(pose: GuidePose, trees: OarTrees, inside) -> bool:
     tip = np.asarray(pose.exit_mm + pose.length_mm * pose.direction)[None]
     if any(float(trees.winding_number(k, tip)[0]) > 0.5 for k in range(len(trees.names))):
         return False
-    pts = tissue_points(pose, 0.5)[1:]
-    pts = pts[(pts - pose.exit_mm) @ pose.direction > 0.5]
-    return not len(pts) or not np.any(np.asarray(inside.winding_number(np.ascontiguousarray(pts), 2.0)) > 0.5)
+    return not reenters(inside, pose)
 
 
 def rank_tandem_poses(case, env, candidates, *, seed: int) -> list[tuple[float, float, GuidePose, float]]:

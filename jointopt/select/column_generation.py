@@ -36,7 +36,7 @@ from ..channels import ChannelObstacles
 from ..channels.guides import GuidePose, guide_dwell_positions, lead_length_mm, plan_guide, pose_of
 from ..channels.layout import plan_layout
 from ..channels.needles import OarTrees, needle_candidates, tissue_distance_mm
-from .needle_milp import choose_needles, times_for, trial_objective
+from .needle_milp import choose_needles, times_for, trial_objective, with_needles
 from ..channels.problem import make_planner, plan_segment
 from ..channels.rrt import RRTOptions
 from ..constants import (CG_CUT_ROUNDS, OBSTACLE_SPACING_MM, PRECHECK_TIME_LIMIT_S, RNG_ADDED, RNG_PRECHECK, RNG_SELECTION_POINTS,
@@ -270,12 +270,8 @@ def _needle_program(case, env, smp, pool, cand_cols, split, channels, budget: in
     keep = [fit.index(i) for i in keep_pool]
     prob_base = smp.problem(smp.columns(base))
     lp_base = solve_dose_volume_lp(prob_base, rounds=lp_rounds)
-    p_cg = prob_base  # column generation's needles on the plan without them, in that order
-    if keep:
-        cols = [split(sub_cols[i]) for i in keep]
-        p_cg = prob_base.with_columns([np.hstack([c[0][k] for c in cols]) for k in range(len(prob_base.target_rates))],
-                                      [np.hstack([c[1][k] for c in cols]) for k in range(len(prob_base.oar_rates))])
-    r_cg = solve_dose_volume_lp(p_cg, rounds=lp_rounds)
+    # column generation's needles on the plan without them, in that order
+    r_cg = solve_dose_volume_lp(with_needles(prob_base, split, sub_cols, keep), rounds=lp_rounds)
     obj_cg, t_ref = r_cg.objective, np.asarray(r_cg.dwell_times_s)
     chosen, rec = choose_needles(case, prob_base, lp_base, sub, sub_cols, split, keep=keep, budget=budget,
                                  t_ref=t_ref)

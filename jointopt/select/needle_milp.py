@@ -76,26 +76,18 @@ def choose_needles(case, prob_base, lp_base, pool, pool_cols, split, *, keep: li
     sub = [pool[i] for i in chosen_pool]
     record["pool_size"] = len(sub)
     # 2. the program
-    tgt_base, oar_base = prob_base.target_rates, prob_base.oar_rates
-    cols = [split(pool_cols[i]) for i in chosen_pool]
-    tgt = [np.hstack([tgt_base[k]] + [c[0][k] for c in cols]) for k in range(len(tgt_base))]
-    oar = [np.hstack([oar_base[k]] + [c[1][k] for c in cols]) for k in range(len(oar_base))]
+    full = with_needles(prob_base, split, pool_cols, chosen_pool)
+    tgt, oar = full.target_rates, full.oar_rates
     nb = prob_base.n_dwells
     sizes = [len(c.positions_mm) for c in sub]
     n_t = nb + sum(sizes)
-    # the released sets at the final plan (its times over the base columns and column generation's needles)
-    t_full = np.zeros(n_t)
-    t_full[:nb] = t_ref[:nb]
-    off = nb
     pos_of = {}
+    off = nb
     for q, s in zip(chosen_pool, sizes):
         pos_of[q] = (off, off + s)
         off += s
-    k_off = nb
-    for q in keep:
-        a, b = pos_of[q]
-        t_full[a:b] = t_ref[k_off:k_off + (b - a)]
-        k_off += b - a
+    # the released sets at the final plan (its times over the base columns and column generation's needles)
+    t_full = times_for(nb, {q: len(pool[q].positions_mm) for q in chosen_pool}, t_ref, keep, chosen_pool)
     mg = prob_base.margin
     m_s = sum(len(v) for v in prob_base.target_volumes_cm3)
     K = len(sub)
@@ -194,17 +186,22 @@ def _row_block(A, n_t: int, nvar: int, s_off: int | None = None, m: int | None =
     return sp.hstack(parts, format="csr")
 
 
+def with_needles(prob_base, split, pool_cols, idx):
+    """``prob_base`` with the dwell columns of the pool needles ``idx`` appended, in that order."""
+    if not idx:
+        return prob_base
+    cols = [split(pool_cols[i]) for i in idx]
+    return prob_base.with_columns([np.hstack([c[0][k] for c in cols]) for k in range(len(prob_base.target_rates))],
+                                  [np.hstack([c[1][k] for c in cols]) for k in range(len(prob_base.oar_rates))])
+
+
 def trial_objective(prob_base, split, pool_cols, idx, lp_rounds: int, starts=()) -> tuple[float, object]:
     """The LP sequence on the subsample with the needles ``idx`` (pool indices) added to the plan without
     needles, from t = 0 and from each of ``starts`` (dwell times over the base columns then ``idx``'s; an
     infeasible one is ignored by the sequence), the best: ``(objective, problem)``."""
+    p = with_needles(prob_base, split, pool_cols, idx)
     if not idx:
-        r = solve_dose_volume_lp(prob_base, rounds=lp_rounds)
-        return r.objective, prob_base
-    cols = [split(pool_cols[i]) for i in idx]
-    tg = [np.hstack([c[0][k] for c in cols]) for k in range(len(prob_base.target_rates))]
-    og = [np.hstack([c[1][k] for c in cols]) for k in range(len(prob_base.oar_rates))]
-    p = prob_base.with_columns(tg, og)
+        return solve_dose_volume_lp(p, rounds=lp_rounds).objective, p
     return max(solve_dose_volume_lp(p, rounds=lp_rounds, start=s0).objective for s0 in (None, *starts)), p
 
 
@@ -221,4 +218,4 @@ def times_for(nb: int, sizes: dict, t_from: np.ndarray, order_from: list, order_
     return np.concatenate(parts)
 
 
-__all__ = ["choose_needles", "conflicts", "times_for", "trial_objective"]
+__all__ = ["choose_needles", "conflicts", "times_for", "trial_objective", "with_needles"]
